@@ -1,0 +1,48 @@
+"""casf: constraint-aware streaming flow policies.
+
+The public API, re-exported here and kept stable:
+
+- distance fields: :class:`Sphere`, :class:`Box`, :class:`Cylinder`, :class:`Capsule`,
+  :class:`HalfSpace`, :class:`InsideBox`, :class:`JointLimits`, :class:`Union`,
+  :class:`Intersection`, :class:`Negation`;
+- constraint handlers, each called as ``handler(x, v)``: :class:`CASF`,
+  :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`.
+"""
+
+from casf.baselines import CBFQP, HardProjection
+from casf.fields import (
+    Box,
+    Capsule,
+    Cylinder,
+    DistanceField,
+    HalfSpace,
+    InsideBox,
+    Intersection,
+    JointLimits,
+    Negation,
+    Sphere,
+    Union,
+)
+from casf.handler import ConstraintHandler, NoShaping
+from casf.shaping import CASF
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "CASF",
+    "CBFQP",
+    "Box",
+    "Capsule",
+    "ConstraintHandler",
+    "Cylinder",
+    "DistanceField",
+    "HalfSpace",
+    "HardProjection",
+    "InsideBox",
+    "Intersection",
+    "JointLimits",
+    "Negation",
+    "NoShaping",
+    "Sphere",
+    "Union",
+]

@@ -1,0 +1,78 @@
+"""The two baselines CASF is compared with: hard projection and the CBF-QP safety filter.
+
+Both solve u* = argmin ½‖u − v‖² s.t. n_k·u >= b_k over their active constraints
+(:func:`solve_halfspace_qp`); they differ only in which constraints are active
+and in the bound b_k.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from torch import Tensor
+
+from casf.baselines.halfspace_qp import check_solver, solve_halfspace_qp
+from casf.fields import DistanceField
+from casf.handler import ConstraintHandler
+
+
+class _HalfSpaceFilter(ConstraintHandler):
+    """A handler whose result is the QP over the half-spaces ``_bounds`` returns."""
+
+    def __init__(self, fields, solver: str, fast_path: bool):
+        super().__init__(fields)
+        self.solver = check_solver(solver)
+        self.fast_path = bool(fast_path)
+
+    def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        raise NotImplementedError
+
+    def _shape(self, x: Tensor, v: Tensor) -> Tensor:
+        d, n = self.constraints(x)
+        bounds, active = self._bounds(d)
+        return solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path)
+
+
+class HardProjection(_HalfSpaceFilter):
+    """Remove the inward normal component on every constraint within ``margin``.
+
+    u* = argmin ½‖u − v‖² s.t. n_k·u >= 0 for all k with d_k <= margin: the
+    projection onto the cone of non-approaching velocities, with several active
+    constraints solved jointly (not projected one after another).
+    """
+
+    def __init__(self, fields: DistanceField | Sequence[DistanceField], margin: float = 0.0, *, solver: str = "daqp"):
+        if not margin >= 0.0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
+        super().__init__(fields, solver, fast_path=True)
+        self.margin = float(margin)
+
+    def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        return d.new_zeros(d.shape), d <= self.margin
+
+
+class CBFQP(_HalfSpaceFilter):
+    """Control-barrier-function safety filter: u* = argmin ½‖u − v‖² s.t. n_k·u >= −γ d_k for all k.
+
+    With the exact distance as barrier h_k = d_k (‖∇d_k‖ = 1), ḣ_k >= −γ h_k keeps
+    {d_k >= 0} forward-invariant. Samples where at most one constraint binds use
+    the closed form (all of them when K = 1); the rest go to ``solver`` through
+    ``qpsolvers`` (``"daqp"`` default; ``"quadprog"``, ``"osqp"`` where installed).
+    ``closed_form=False`` sends every sample to the solver.
+    """
+
+    def __init__(
+        self,
+        fields: DistanceField | Sequence[DistanceField],
+        gamma: float = 5.0,
+        solver: str = "daqp",
+        *,
+        closed_form: bool = True,
+    ):
+        if not gamma > 0.0:
+            raise ValueError(f"gamma must be > 0, got {gamma}")
+        super().__init__(fields, solver, fast_path=closed_form)
+        self.gamma = float(gamma)
+
+    def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
+        return -self.gamma * d, d.new_ones(d.shape, dtype=bool)

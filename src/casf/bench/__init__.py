@@ -1,0 +1,1 @@
+"""Benchmarks: scenes and tasks registered by name, and the speed benchmark."""

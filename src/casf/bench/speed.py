@@ -1,0 +1,119 @@
+"""`casf bench speed`: time per call and per sample of every handler over dimensions, constraints and batch sizes.
+
+Scene: K spheres of radius 0.2 with centres uniform in [−1, 1]^D, states uniform in
+[−1.5, 1.5]^D outside every sphere, unit-length random velocities, so that a good share of the samples is
+within influence of a constraint. Each configuration is timed by repeating calls for
+at least ``min_time`` seconds after a warm-up; the median of the repeats is reported.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable, Iterable
+
+import torch
+
+from casf.baselines import CBFQP, HardProjection
+from casf.fields import Sphere
+from casf.handler import ConstraintHandler
+from casf.shaping import CASF
+
+DIMS = (2, 7)
+CONSTRAINTS = (1, 8, 32)
+BATCHES = (1, 64, 1024, 16384)
+
+
+def handlers(fields, k: int, compile: bool) -> dict[str, ConstraintHandler]:
+    """The timed methods: CASF per schedule (and directional), closed-form CBF (K = 1), CBF-QP loop, projection."""
+    out: dict[str, ConstraintHandler] = {
+        "casf-paper": CASF(fields, schedule="paper"),
+        "casf-barrier": CASF(fields, schedule="barrier"),
+        "casf-directional": CASF(fields, schedule="barrier", directional=True),
+        "cbf-qp-daqp-loop": CBFQP(fields, solver="daqp", closed_form=False),
+        "projection": HardProjection(fields),
+    }
+    if k == 1:
+        out["cbf-closed-form"] = CBFQP(fields)
+    if compile:
+        out["casf-barrier-compiled"] = CASF(fields, schedule="barrier", compile=True)
+    return out
+
+
+def feasible_states(fields: Sphere, batch: int, g: torch.Generator) -> torch.Tensor:
+    """``batch`` states uniform in [−1.5, 1.5]^D outside every sphere (rejection sampling)."""
+    kept: list[torch.Tensor] = []
+    while sum(len(k) for k in kept) < batch:
+        x = torch.rand(2 * batch, fields.dim, generator=g, dtype=torch.float64) * 3 - 1.5
+        kept.append(x[(fields.components(x)[0] > 0).all(-1)])
+    return torch.cat(kept)[:batch]
+
+
+def time_call(fn: Callable[[], object], min_time: float, sync: Callable[[], None]) -> float:
+    """Median seconds per call over repeats of at least ``min_time`` seconds in all (after a warm-up call)."""
+    fn()
+    sync()
+    samples: list[float] = []
+    start = time.perf_counter()
+    while time.perf_counter() - start < min_time or len(samples) < 3:
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        samples.append(time.perf_counter() - t0)
+        if len(samples) >= 2000:
+            break
+    return statistics.median(samples)
+
+
+def run_speed(
+    dims: Iterable[int] = DIMS,
+    constraints: Iterable[int] = CONSTRAINTS,
+    batches: Iterable[int] = BATCHES,
+    device: str = "cpu",
+    dtype: torch.dtype = torch.float32,
+    compile: bool = False,
+    min_time: float = 0.3,
+    max_loop_batch: int = 1024,
+    seed: int = 0,
+    progress: Callable[[str], None] | None = None,
+) -> list[dict]:
+    """Rows {"method", "dim", "constraints", "batch", "us_per_call", "ns_per_sample"}.
+
+    The per-sample solver loop is timed up to ``max_loop_batch`` samples (its cost is linear in the batch).
+    """
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for dim in dims:
+        for k in constraints:
+            centres = torch.rand(k, dim, generator=g, dtype=torch.float64) * 2 - 1
+            fields = Sphere(centres, 0.2)
+            for name, handler in handlers(fields, k, compile).items():
+                handler = handler.to(device=device, dtype=dtype)
+                for batch in batches:
+                    if name == "cbf-qp-daqp-loop" and batch > max_loop_batch:
+                        continue
+                    x = feasible_states(fields, batch, g).to(device=device, dtype=dtype)
+                    v = torch.nn.functional.normalize(torch.randn(batch, dim, generator=g), dim=-1).to(device=device, dtype=dtype)
+                    with torch.no_grad():
+                        seconds = time_call(lambda: handler(x, v), min_time, sync)
+                    row = {
+                        "method": name,
+                        "dim": dim,
+                        "constraints": k,
+                        "batch": batch,
+                        "us_per_call": seconds * 1e6,
+                        "ns_per_sample": seconds * 1e9 / batch,
+                    }
+                    rows.append(row)
+                    if progress:
+                        progress(f"{name:>22} D={dim} K={k:<3} B={batch:<6} {row['us_per_call']:10.1f} us/call {row['ns_per_sample']:10.1f} ns/sample")
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    """A fixed-width table, one line per configuration, grouped by (D, K)."""
+    lines = [f"{'method':>22} {'D':>2} {'K':>3} {'batch':>6} {'us/call':>10} {'ns/sample':>10}"]
+    for r in sorted(rows, key=lambda r: (r["dim"], r["constraints"], r["method"], r["batch"])):
+        lines.append(f"{r['method']:>22} {r['dim']:>2} {r['constraints']:>3} {r['batch']:>6} {r['us_per_call']:>10.1f} {r['ns_per_sample']:>10.1f}")
+    return "\n".join(lines)

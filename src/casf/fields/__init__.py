@@ -1,0 +1,24 @@
+"""Differentiable signed distance fields: positive where feasible, negative in violation."""
+
+from casf.fields.base import DistanceField
+from casf.fields.bounds import InsideBox, JointLimits
+from casf.fields.compose import FieldStack, Intersection, Negation, Union, as_field_list
+from casf.fields.primitives import Box, Capsule, Cylinder, HalfSpace, Primitive, Sphere, box_distance
+
+__all__ = [
+    "Box",
+    "Capsule",
+    "Cylinder",
+    "DistanceField",
+    "FieldStack",
+    "HalfSpace",
+    "InsideBox",
+    "Intersection",
+    "JointLimits",
+    "Negation",
+    "Primitive",
+    "Sphere",
+    "Union",
+    "as_field_list",
+    "box_distance",
+]

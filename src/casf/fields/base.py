@@ -1,0 +1,131 @@
+"""The distance-field interface every constraint of casf implements.
+
+Convention: a field d maps points x of shape (..., D) to signed distances of
+shape (...), positive where feasible and negative in violation; its gradient
+has shape (..., D). A field may hold K *components* (K spheres, the 2D faces of
+a box one must stay inside): ``field(x)`` is then the distance to the nearest
+one, while the constraint handlers see each component as a constraint k of its
+own through :meth:`DistanceField.components`.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from casf.checks import check_points
+
+
+class DistanceField(nn.Module):
+    """Base class: subclasses implement ``_distance`` and, where they can, analytic gradients.
+
+    Subclasses override
+
+    - ``_distance(x) -> (...)``: the signed distance (required unless
+      ``_components`` is given, whose minimum is then the distance);
+    - ``_distance_and_gradient(x) -> ((...), (..., D))``: analytic gradient
+      (default: autograd through ``_distance``);
+    - ``_components(x) -> ((..., K), (..., K, D))``: the per-component
+      distances and gradients (default: the field itself, K = 1).
+
+    The public methods validate ``x`` (shape (..., D), finite) and return
+    tensors of the dtype and device of ``x``.
+
+    ``unit_gradient`` says whether ‖∇d‖ = 1 holds exactly (exact SDFs); handlers
+    normalise the gradients of fields where it does not.
+    """
+
+    unit_gradient: bool = False
+
+    def __init__(self, dim: int):
+        super().__init__()
+        if dim < 1:
+            raise ValueError(f"dim must be >= 1, got {dim}")
+        self.dim = int(dim)
+
+    @property
+    def num_components(self) -> int:
+        """K, the number of constraints the handlers see in this field."""
+        return 1
+
+    def forward(self, x: Tensor) -> Tensor:
+        """Signed distance d(x), shape x.shape[:-1]."""
+        check_points(x, self.dim)
+        return self._distance(x)
+
+    def gradient(self, x: Tensor) -> Tensor:
+        """Gradient of the signed distance, shape x.shape; a deterministic unit vector where undefined."""
+        check_points(x, self.dim)
+        return self._distance_and_gradient(x)[1]
+
+    def distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """(d, ∇d) in one pass: shapes (...) and (..., D)."""
+        check_points(x, self.dim)
+        return self._distance_and_gradient(x)
+
+    def components(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Per-component distances (..., K) and gradients (..., K, D)."""
+        check_points(x, self.dim)
+        return self._components(x)
+
+    # ---- overridable kernels (no input checks) ----
+    def _distance(self, x: Tensor) -> Tensor:
+        return self._components(x)[0].amin(dim=-1)
+
+    def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if type(self)._components is not DistanceField._components:
+            d, g = self._components(x)
+            return nearest_component(d, g)
+        return autograd_distance_and_gradient(self._distance, x)
+
+    def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        d, g = self._distance_and_gradient(x)
+        return d.unsqueeze(-1), g.unsqueeze(-2)
+
+
+def nearest_component(d: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
+    """The minimum over components: d (..., K), g (..., K, D) -> (...), (..., D)."""
+    d_min, k = d.min(dim=-1, keepdim=True)
+    g_min = torch.take_along_dim(g, k.unsqueeze(-1), dim=-2).squeeze(-2)
+    return d_min.squeeze(-1), g_min
+
+
+def autograd_distance_and_gradient(distance, x: Tensor) -> tuple[Tensor, Tensor]:
+    """(d(x), ∇d(x)) by autograd, without keeping a graph: for fields with no analytic gradient."""
+    with torch.enable_grad():
+        xg = x.detach().requires_grad_(True)
+        d = distance(xg)
+        (g,) = torch.autograd.grad(d.sum(), xg)
+    return d.detach(), g
+
+
+def unit_or_fallback(v: Tensor, fallback: Tensor) -> tuple[Tensor, Tensor]:
+    """v / ‖v‖ along the last axis, and ‖v‖; ``fallback`` (broadcastable unit vector) where ‖v‖ is 0.
+
+    Arithmetic rather than boolean masking (boolean kernels are ~10× slower on CPU):
+    below the threshold τ the unit vector is blended towards ``fallback``, exactly
+    ``fallback`` at v = 0. Neither the value nor its autograd gradient is NaN.
+    """
+    norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
+    tau = torch.finfo(v.dtype).tiny ** 0.5
+    degenerate = (1.0 - norm / tau).clamp_min(0.0)  # 1 at v = 0, 0 for ‖v‖ >= τ
+    unit = v / norm.clamp_min(tau) + degenerate * fallback.to(v)
+    return unit, norm.squeeze(-1)
+
+
+def first_axis(dim: int, like: Tensor) -> Tensor:
+    """The unit vector e_0 in R^dim with the dtype and device of ``like``."""
+    e = torch.zeros(dim, dtype=like.dtype, device=like.device)
+    e[0] = 1.0
+    return e
+
+
+def perpendicular_unit(axis: Tensor) -> Tensor:
+    """A deterministic unit vector orthogonal to each unit ``axis`` (..., D), D >= 2.
+
+    Gram–Schmidt of the coordinate axis least aligned with ``axis``.
+    """
+    k = axis.abs().argmin(dim=-1, keepdim=True)
+    e = torch.zeros_like(axis).scatter_(-1, k, 1.0)
+    p = e - (e * axis).sum(-1, keepdim=True) * axis
+    return p / torch.linalg.vector_norm(p, dim=-1, keepdim=True)

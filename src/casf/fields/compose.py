@@ -1,0 +1,151 @@
+"""Composition of distance fields: union, intersection, negation, and field lists.
+
+Fields measure feasibility (positive = allowed), so combining *forbidden* sets:
+
+- ``Union``: forbidden where any field is violated: d = min_i d_i
+  (smooth: d = −s log Σ_i exp(−d_i / s), a lower bound within s log n of the min);
+- ``Intersection``: forbidden only where all are violated: d = max_i d_i;
+- ``Negation``: the complement: d = −d_i.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from casf.fields.base import DistanceField, nearest_component
+from casf.fields.primitives import Primitive, concatenate
+
+
+def as_field_list(fields: DistanceField | Sequence[DistanceField], name: str = "fields") -> list[DistanceField]:
+    """One field or a sequence of them, as a non-empty list of fields of one dimension."""
+    items = [fields] if isinstance(fields, DistanceField) else list(fields)
+    if not items:
+        raise ValueError(f"{name} must hold at least one distance field")
+    for i, f in enumerate(items):
+        if not isinstance(f, DistanceField):
+            raise ValueError(f"{name}[{i}] must be a DistanceField, got {type(f).__name__}")
+    dims = {f.dim for f in items}
+    if len(dims) != 1:
+        raise ValueError(f"{name} must share one dimension, got dimensions {[f.dim for f in items]}")
+    return items
+
+
+class FieldStack(nn.Module):
+    """All components of a list of fields, evaluated together: (..., K) distances, (..., K, D) gradients.
+
+    Consecutive primitives of one class are merged into one batched field, so a
+    list of 32 spheres costs one evaluation, not 32.
+    """
+
+    def __init__(self, fields: DistanceField | Sequence[DistanceField]):
+        super().__init__()
+        items = as_field_list(fields)
+        self.dim = items[0].dim
+        self.fields = nn.ModuleList(_merge_consecutive(items))
+        self.num_components = sum(f.num_components for f in self.fields)
+        self.unit_gradient = all(f.unit_gradient for f in self.fields)
+
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Distances (..., K) and unit normals (..., K, D) of every component (no input checks)."""
+        parts = [f._components(x) for f in self.fields]
+        if len(parts) == 1:
+            d, g = parts[0]
+        else:
+            d, g = torch.cat([d for d, _ in parts], dim=-1), torch.cat([g for _, g in parts], dim=-2)
+        if not self.unit_gradient:
+            g = g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
+        return d, g
+
+
+def _merge_consecutive(items: list[DistanceField]) -> list[DistanceField]:
+    groups: list[list[DistanceField]] = []
+    for f in items:
+        if groups and isinstance(f, Primitive) and type(f) is type(groups[-1][0]):
+            groups[-1].append(f)
+        else:
+            groups.append([f])
+    return [g[0] if len(g) == 1 else concatenate(g) for g in groups]
+
+
+def _member_values(members: nn.ModuleList, x: Tensor) -> tuple[Tensor, Tensor]:
+    """Each member's distance and gradient, stacked: (..., n), (..., n, D)."""
+    parts = [m._distance_and_gradient(x) for m in members]
+    return torch.stack([d for d, _ in parts], -1), torch.stack([g for _, g in parts], -2)
+
+
+class Union(DistanceField):
+    """Forbidden where any member is violated: d = min_i d_i, or the smooth minimum with ``smoothness`` s > 0.
+
+    With s = 0 the handlers see every member's components as separate constraints
+    (exactly like passing the list); with s > 0 the union is one smooth constraint
+    with gradient Σ_i softmax(−d/s)_i ∇d_i.
+    """
+
+    def __init__(self, fields: Sequence[DistanceField], smoothness: float = 0.0):
+        items = as_field_list(fields)
+        super().__init__(items[0].dim)
+        if not smoothness >= 0.0:
+            raise ValueError(f"smoothness must be >= 0, got {smoothness}")
+        self.smoothness = float(smoothness)
+        self.members = nn.ModuleList(items)
+        self.stack = FieldStack(items) if smoothness == 0.0 else None
+        self.unit_gradient = smoothness == 0.0 and all(f.unit_gradient for f in items)
+
+    @property
+    def num_components(self) -> int:
+        return self.stack.num_components if self.stack is not None else 1
+
+    def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        d, g = _member_values(self.members, x)  # (..., n), (..., n, D)
+        if self.smoothness == 0.0:
+            return nearest_component(d, g)
+        s = self.smoothness
+        weights = torch.softmax(-d / s, dim=-1)
+        return -s * torch.logsumexp(-d / s, dim=-1), (weights.unsqueeze(-1) * g).sum(-2)
+
+    def _distance(self, x: Tensor) -> Tensor:
+        return self._distance_and_gradient(x)[0]
+
+    def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if self.stack is not None:
+            return self.stack(x)
+        d, g = self._distance_and_gradient(x)
+        return d.unsqueeze(-1), g.unsqueeze(-2)
+
+
+class Intersection(DistanceField):
+    """Forbidden only where every member is violated: d = max_i d_i, gradient of the maximising member."""
+
+    def __init__(self, fields: Sequence[DistanceField]):
+        items = as_field_list(fields)
+        super().__init__(items[0].dim)
+        self.members = nn.ModuleList(items)
+        self.unit_gradient = all(f.unit_gradient for f in items)
+
+    def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        d, g = _member_values(self.members, x)
+        d_min, g_min = nearest_component(-d, g)  # max d = −min(−d)
+        return -d_min, g_min
+
+    def _distance(self, x: Tensor) -> Tensor:
+        return self._distance_and_gradient(x)[0]
+
+
+class Negation(DistanceField):
+    """The complement of a field's forbidden set: d = −d_f, ∇d = −∇d_f (e.g. stay inside a sphere)."""
+
+    def __init__(self, field: DistanceField):
+        (field,) = as_field_list(field, "field")
+        super().__init__(field.dim)
+        self.field = field
+        self.unit_gradient = field.unit_gradient
+
+    def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        d, g = self.field._distance_and_gradient(x)
+        return -d, -g
+
+    def _distance(self, x: Tensor) -> Tensor:
+        return -self.field._distance(x)

@@ -1,0 +1,1 @@
+"""Figures: shaped 2-D fields, rollouts, correction masks."""

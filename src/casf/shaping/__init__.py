@@ -1,0 +1,7 @@
+"""CASF shaping: metrics from distance fields, and ṽ = M⁻¹ v."""
+
+from casf.shaping.casf import CASF
+from casf.shaping.metric import apply_inverse_metric, dense_metric
+from casf.shaping.schedules import approach_gate, barrier_step_bound, gaussian_influence
+
+__all__ = ["CASF", "apply_inverse_metric", "approach_gate", "barrier_step_bound", "dense_metric", "gaussian_influence"]

@@ -1,0 +1,66 @@
+"""Influence, stiffness and gating functions of the CASF metric.
+
+All are elementwise on distances d of shape (..., K) and return (..., K).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+SCHEDULES = ("paper", "barrier")
+
+
+INFLUENCE_CUTOFF = 40.0  # κ d² beyond which w is exactly 0 (exp(−40) = 4e−18)
+
+
+def gaussian_influence(d: Tensor, kappa: Tensor) -> Tensor:
+    """w(d) = exp(−κ d²) for d >= 0 and w = 1 for d <= 0 (inside a constraint the influence is full).
+
+    Shifted by exp(−40) so that w is exactly 0 beyond κ d² = 40 (an absolute change below
+    5e−18): far constraints then cost no subnormal arithmetic, which is two orders of
+    magnitude slower on x86 CPUs.
+    """
+    z = (kappa * d.clamp_min(0.0).square()).clamp_max(INFLUENCE_CUTOFF)
+    return (torch.exp(-z) - math.exp(-INFLUENCE_CUTOFF)) / (1.0 - math.exp(-INFLUENCE_CUTOFF))
+
+
+def normal_stiffness_ratio(d: Tensor, alpha: Tensor, schedule: str) -> tuple[Tensor, Tensor]:
+    """α(d) as a ratio p / q, so that the barrier's α = α0 / d stays exact at d = 0 (q = 0).
+
+    - ``paper``:   α(d) = α (constant): p = α, q = 1;
+    - ``barrier``: α(d) = α0 / d:       p = α0, q = max(d, 0) (α = +∞ on and inside the boundary).
+    """
+    if schedule == "paper":
+        return alpha.expand_as(d), torch.ones_like(d)
+    if schedule == "barrier":
+        return alpha.expand_as(d), d.clamp_min(0.0)
+    raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+
+
+def approach_gate(cos_approach: Tensor, width: float) -> Tensor:
+    """g(s) = t (2 − t), t = clamp(s / width, 0, 1): 0 for departing or tangential motion (s <= 0), 1 for s >= width.
+
+    s = −(n·v)/‖v‖ is the cosine of the approach angle. The gate rises linearly from
+    s = 0 (slope 2/width), which keeps the barrier guarantee: the shaped approach speed
+    stays proportional to d however grazing the approach (a gate that starts flat would
+    let d fall like √d and reach 0 in finite time).
+    """
+    t = (cos_approach / width).clamp(0.0, 1.0)
+    return t * (2.0 - t)
+
+
+def barrier_step_bound(alpha0: float, kappa: float) -> float:
+    """h* = min_{d >= 0} (d + α0 exp(−κ d²)): Euler steps with Δt·‖v‖ < h* keep d > 0 (one convex constraint).
+
+    Closed form α0 when α0 √(2κ/e) <= 1 (the function is then increasing); otherwise the
+    minimum over a fine grid minus the grid's worst-case error.
+    """
+    slope = alpha0 * math.sqrt(2.0 * kappa / math.e)
+    if slope <= 1.0:
+        return alpha0
+    grid = torch.linspace(0.0, 4.0 / math.sqrt(kappa), 20001, dtype=torch.float64)
+    values = grid + alpha0 * torch.exp(-kappa * grid.square())
+    return float(values.min()) - float(grid[1]) * (1.0 + slope)

@@ -1,0 +1,90 @@
+"""Baselines: the CBF-QP satisfies every constraint and is optimal; projection removes inward motion."""
+
+import numpy as np
+import pytest
+import qpsolvers
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from casf import CBFQP, HardProjection, InsideBox, NoShaping, Sphere
+from casf.baselines import solve_halfspace_qp
+
+F64 = torch.float64
+
+
+def random_scene(seed: int, dim: int, k: int):
+    g = torch.Generator().manual_seed(seed)
+    spheres = Sphere(torch.randn(k, dim, generator=g, dtype=F64), 0.2 + 0.3 * torch.rand(k, generator=g, dtype=F64))
+    x = torch.randn(200, dim, generator=g, dtype=F64) * 1.5
+    v = torch.randn(200, dim, generator=g, dtype=F64) * 2.0
+    return spheres, x, v
+
+
+@given(st.integers(0, 10_000), st.sampled_from([2, 3, 7]), st.integers(1, 6), st.floats(0.5, 20.0))
+def test_cbf_satisfies_every_constraint_and_matches_the_solver(seed, dim, k, gamma):
+    spheres, x, v = random_scene(seed, dim, k)
+    fast = CBFQP(spheres, gamma=gamma)
+    u = fast(x, v)
+    d, n = spheres.components(x)
+    assert ((n @ u.unsqueeze(-1)).squeeze(-1) >= -gamma * d - 1e-7).all()
+    slow = CBFQP(spheres, gamma=gamma, solver="quadprog", closed_form=False)(x, v)
+    assert torch.allclose(u, slow, atol=1e-6)
+
+
+def test_cbf_closed_form_for_one_constraint():
+    sphere = Sphere([0.0, 0.0], 0.5)
+    x, v = torch.tensor([[-1.0, 0.0]], dtype=F64), torch.tensor([[3.0, 1.0]], dtype=F64)
+    u = CBFQP(sphere, gamma=2.0)(x, v)  # n = (−1, 0), d = 0.5: −u_x >= −1 -> u_x <= 1
+    assert torch.allclose(u, torch.tensor([[1.0, 1.0]], dtype=F64))
+
+
+def test_cbf_with_two_binding_constraints_uses_the_solver():
+    walls = InsideBox([0.0, 0.0], [1.0, 1.0])
+    x, v = torch.tensor([[0.0, 0.0]], dtype=F64), torch.tensor([[-1.0, -2.0]], dtype=F64)
+    u = CBFQP(walls, gamma=1.0)(x, v)  # both walls at d = 0: u >= 0 componentwise
+    assert torch.allclose(u, torch.zeros(1, 2, dtype=F64), atol=1e-9)
+    expected = qpsolvers.solve_qp(np.eye(2), -v[0].numpy(), -np.eye(2), np.zeros(2), solver="daqp")
+    assert np.allclose(u[0].numpy(), expected)
+
+
+@given(st.integers(0, 10_000), st.sampled_from([2, 3]), st.integers(1, 5), st.floats(0.0, 0.5))
+def test_projection_leaves_no_inward_component_on_active_constraints(seed, dim, k, margin):
+    spheres, x, v = random_scene(seed, dim, k)
+    u = HardProjection(spheres, margin=margin)(x, v)
+    d, n = spheres.components(x)
+    inward = (n @ u.unsqueeze(-1)).squeeze(-1)
+    active = d <= margin
+    assert (inward[active] >= -1e-9).all()
+    untouched = ~active.any(-1)
+    assert torch.equal(u[untouched], v[untouched])
+    # optimal: the same point another solver finds for every sample
+    reference = solve_halfspace_qp(v, n, torch.zeros_like(d), active, "quadprog", fast_path=False)
+    assert torch.allclose(u, reference, atol=1e-6)
+
+
+def test_projection_corner_is_handled_jointly():
+    walls = InsideBox([0.0, 0.0], [1.0, 1.0])
+    x = torch.tensor([[0.0, 0.0]], dtype=F64)
+    v = torch.tensor([[-1.0, 0.5]], dtype=F64)  # presses into x = 0, leaves y = 0
+    assert torch.allclose(HardProjection(walls)(x, v), torch.tensor([[0.0, 0.5]], dtype=F64))
+    v = torch.tensor([[-1.0, -1.0]], dtype=F64)
+    assert torch.allclose(HardProjection(walls)(x, v), torch.zeros(1, 2, dtype=F64), atol=1e-9)
+
+
+def test_no_shaping_is_the_identity_and_checks_input():
+    x, v = torch.randn(4, 3), torch.randn(4, 3)
+    assert torch.equal(NoShaping()(x, v), v)
+    with pytest.raises(ValueError, match="same shape"):
+        NoShaping()(x, v[:2])
+    with pytest.raises(ValueError, match="non-finite"):
+        NoShaping()(x, v * float("nan"))
+
+
+def test_unknown_solver_and_bad_parameters():
+    with pytest.raises(ValueError, match="not installed; available"):
+        CBFQP(Sphere([0.0, 0.0], 0.5), solver="nonexistent")
+    with pytest.raises(ValueError, match="gamma must be > 0"):
+        CBFQP(Sphere([0.0, 0.0], 0.5), gamma=0.0)
+    with pytest.raises(ValueError, match="margin must be >= 0"):
+        HardProjection(Sphere([0.0, 0.0], 0.5), margin=-1.0)

@@ -1,0 +1,193 @@
+"""Distance fields: exact values, analytic gradients against autograd, unit gradients, batching, bad input."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from casf import Box, Capsule, Cylinder, HalfSpace, InsideBox, Intersection, JointLimits, Negation, Sphere, Union
+from casf.fields import FieldStack
+from casf.fields.base import autograd_distance_and_gradient
+
+F64 = torch.float64
+
+
+def random_rotation(dim: int, seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    q, r = torch.linalg.qr(torch.randn(dim, dim, generator=g, dtype=F64))
+    return q * torch.sign(torch.diagonal(r))
+
+
+def make_fields(dim: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    c = torch.randn(dim, generator=g, dtype=F64) * 0.5
+    fields = {
+        "sphere": Sphere(c, 0.7),
+        "box": Box(c, [0.4 + 0.1 * i for i in range(dim)]),
+        "rotated_box": Box(c, [0.3 + 0.2 * i for i in range(dim)], rotation=random_rotation(dim, seed)),
+        "capsule": Capsule(c, c + torch.randn(dim, generator=g, dtype=F64), 0.3),
+        "halfspace": HalfSpace(torch.randn(dim, generator=g, dtype=F64), 0.2),
+        "inside_box": InsideBox(-torch.ones(dim), torch.ones(dim) * 1.5),
+    }
+    if dim >= 2:
+        fields["cylinder"] = Cylinder(c, torch.randn(dim, generator=g, dtype=F64), 0.5, 0.4)
+    return fields
+
+
+@pytest.mark.parametrize("dim", [2, 3, 7])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_analytic_gradient_matches_autograd_and_is_unit(dim, seed):
+    x = torch.randn(512, dim, generator=torch.Generator().manual_seed(seed + 10), dtype=F64) * 1.5
+    for name, field in make_fields(dim, seed).items():
+        d, g = field.distance_and_gradient(x)
+        d_ag, g_ag = autograd_distance_and_gradient(field._distance, x)
+        assert torch.allclose(d, d_ag), name
+        assert torch.allclose(g, g_ag, atol=1e-9), name
+        assert torch.allclose(g.norm(dim=-1), torch.ones(512, dtype=F64), atol=1e-12), name
+
+
+def test_sphere_values():
+    s = Sphere([1.0, 2.0, 3.0], 0.5)
+    x = torch.tensor([[1.0, 2.0, 5.0], [1.0, 2.0, 3.25]], dtype=F64)
+    assert torch.allclose(s(x), torch.tensor([1.5, -0.25], dtype=F64))
+
+
+def test_box_matches_brute_force_surface_distance():
+    box = Box([0.0, 0.0], [1.0, 0.5])
+    t = torch.linspace(-1, 1, 4001, dtype=F64)
+    surface = torch.cat([torch.stack([t, 0.5 * torch.ones_like(t)], -1), torch.stack([t, -0.5 * torch.ones_like(t)], -1),
+                         torch.stack([torch.ones_like(t), 0.5 * t], -1), torch.stack([-torch.ones_like(t), 0.5 * t], -1)])
+    x = torch.randn(300, 2, generator=torch.Generator().manual_seed(3), dtype=F64) * 1.5
+    brute = torch.cdist(x, surface).min(-1).values
+    inside = (x[:, 0].abs() < 1) & (x[:, 1].abs() < 0.5)
+    brute = torch.where(inside, -brute, brute)
+    assert torch.allclose(box(x), brute, atol=1e-3)
+
+
+def test_rotated_box_is_the_axis_aligned_box_in_its_frame():
+    rot = random_rotation(3, 4)
+    c = torch.tensor([0.2, -0.1, 0.3], dtype=F64)
+    box, aligned = Box(c, [0.3, 0.5, 0.7], rotation=rot), Box([0.0, 0.0, 0.0], [0.3, 0.5, 0.7])
+    x = torch.randn(200, 3, dtype=F64)
+    assert torch.allclose(box(c + x @ rot.T), aligned(x))
+
+
+def test_cylinder_values():
+    cyl = Cylinder([0.0, 0.0, 0.0], [0.0, 0.0, 2.0], radius=1.0, half_height=0.5)
+    x = torch.tensor([[0.0, 0.0, 2.0], [3.0, 0.0, 0.0], [4.0, 0.0, 4.5], [0.0, 0.5, 0.25]], dtype=F64)
+    assert torch.allclose(cyl(x), torch.tensor([1.5, 2.0, 5.0, -0.25], dtype=F64))
+
+
+def test_capsule_is_a_union_of_spheres_along_its_segment():
+    a, b = torch.tensor([0.0, 0.0, 0.0], dtype=F64), torch.tensor([1.0, 1.0, 0.0], dtype=F64)
+    centres = a + torch.linspace(0, 1, 2001, dtype=F64)[:, None] * (b - a)
+    x = torch.randn(200, 3, dtype=F64)
+    brute = torch.cdist(x, centres).min(-1).values - 0.25
+    assert torch.allclose(Capsule(a, b, 0.25)(x), brute, atol=1e-3)
+
+
+def test_halfspace_and_bounds():
+    h = HalfSpace([0.0, 2.0], 1.0)  # feasible where y >= 0.5
+    assert torch.allclose(h(torch.tensor([[3.0, 1.5]], dtype=F64)), torch.tensor([1.0], dtype=F64))
+    box = InsideBox([-1.0, -1.0], [1.0, 2.0])
+    x = torch.tensor([[0.0, 0.0], [0.9, 1.5], [2.0, 0.0], [2.0, 3.0]], dtype=F64)
+    assert torch.allclose(box(x), torch.tensor([1.0, 0.1, -1.0, -math.sqrt(2)], dtype=F64))
+    d, n = box.components(x[:1])
+    assert d.shape == (1, 4) and torch.allclose(d, torch.tensor([[1.0, 1.0, 1.0, 2.0]], dtype=F64))
+    limits = JointLimits([-2.0, -1.0, 0.0], [2.0, 1.0, 3.0])
+    assert torch.allclose(limits(torch.tensor([1.5, 0.0, 0.5], dtype=F64)), torch.tensor(0.5, dtype=F64))
+
+
+def test_degenerate_points_give_deterministic_unit_gradients():
+    cases = [
+        (Sphere([0.0, 0.0, 0.0], 1.0), torch.zeros(3)),
+        (Box([0.0, 0.0], [1.0, 1.0]), torch.zeros(2)),
+        (Capsule([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.2), torch.tensor([0.5, 0.0, 0.0])),
+        (Cylinder([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 2.0), torch.zeros(3)),
+        (InsideBox([-1.0, -1.0], [1.0, 1.0]), torch.zeros(2)),
+    ]
+    for field, x in cases:
+        for dtype in (torch.float32, F64):
+            g = field.gradient(x.to(dtype))
+            assert torch.isfinite(g).all() and torch.allclose(g.norm(), torch.tensor(1.0, dtype=dtype)), type(field)
+            assert torch.equal(g, field.gradient(x.to(dtype))), type(field)
+
+
+@given(st.sampled_from([(), (5,), (3, 4)]), st.integers(0, 10_000))
+def test_batch_shapes_agree_per_sample(batch, seed):
+    fields = make_fields(3, seed % 7)
+    x = torch.randn(*batch, 3, generator=torch.Generator().manual_seed(seed), dtype=F64)
+    flat = x.reshape(-1, 3)
+    for name, field in fields.items():
+        d, g = field.distance_and_gradient(x)
+        assert d.shape == batch and g.shape == (*batch, 3), name
+        d_each = torch.stack([field(p) for p in flat]) if flat.shape[0] else d.reshape(-1)
+        assert torch.allclose(d.reshape(-1), d_each), name
+
+
+def test_float32_and_float64_agree():
+    x = torch.randn(256, 3, dtype=F64)
+    for name, field in make_fields(3, 5).items():
+        d64, g64 = field.distance_and_gradient(x)
+        d32, g32 = field.distance_and_gradient(x.float())
+        assert d32.dtype == torch.float32 and g32.dtype == torch.float32
+        assert torch.allclose(d32.double(), d64, atol=1e-5), name
+        near_medial = (g32.double() - g64).norm(dim=-1) > 1e-3  # argmax ties may flip on the medial axis
+        assert near_medial.float().mean() < 0.02, name
+
+
+def test_compositions():
+    a, b = Sphere([0.0, 0.0], 0.5), Sphere([1.0, 0.0], 0.5)
+    x = torch.randn(400, 2, dtype=F64)
+    da, db = a(x), b(x)
+    assert torch.allclose(Union([a, b])(x), torch.minimum(da, db))
+    smooth = Union([a, b], smoothness=0.05)(x)
+    assert (smooth <= torch.minimum(da, db) + 1e-12).all() and (smooth >= torch.minimum(da, db) - 0.05 * math.log(2) - 1e-12).all()
+    assert torch.allclose(Intersection([a, b])(x), torch.maximum(da, db))
+    assert torch.allclose(Negation(a)(x), -da)
+    d, g = Union([a, b], smoothness=0.05).distance_and_gradient(x)
+    _, g_ag = autograd_distance_and_gradient(Union([a, b], smoothness=0.05)._distance, x)
+    assert torch.allclose(g, g_ag, atol=1e-10)
+    assert Union([a, b]).num_components == 2 and Union([a, b], smoothness=0.1).num_components == 1
+
+
+def test_field_stack_merges_spheres_without_changing_results():
+    spheres = [Sphere([float(i), 0.0], 0.3) for i in range(5)]
+    stack = FieldStack([*spheres, InsideBox([-1.0, -1.0], [6.0, 1.0])])
+    assert len(stack.fields) == 2 and stack.num_components == 5 + 4
+    x = torch.randn(50, 2, dtype=F64)
+    d, n = stack(x)
+    assert torch.allclose(d[:, :5], torch.stack([s(x) for s in spheres], -1))
+    assert torch.allclose(n[:, 2], spheres[2].gradient(x))
+
+
+@pytest.mark.parametrize(
+    "build, message",
+    [
+        (lambda: Sphere([0.0, 0.0], -1.0), "radius must be non-negative"),
+        (lambda: InsideBox([0.0, 2.0], [1.0, 1.0]), "lower must be < upper"),
+        (lambda: JointLimits([0.0], [0.0, 1.0]), "same shape"),
+        (lambda: Box([0.0, 0.0], [1.0, 0.0]), "half_extents must be positive"),
+        (lambda: Box([0.0, 0.0], [1.0, 1.0], rotation=[[1.0, 1.0], [0.0, 1.0]]), "orthonormal"),
+        (lambda: Cylinder([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], 1.0, 1.0), "non-zero"),
+        (lambda: Capsule([0.0, 0.0], [0.0, 0.0], 1.0), "must differ"),
+        (lambda: Sphere([float("nan"), 0.0], 1.0), "finite"),
+        (lambda: Union([]), "at least one"),
+        (lambda: Union([Sphere([0.0], 1.0), Sphere([0.0, 0.0], 1.0)]), "one dimension"),
+    ],
+)
+def test_bad_parameters_raise_clear_errors(build, message):
+    with pytest.raises(ValueError, match=message):
+        build()
+
+
+def test_bad_points_raise_clear_errors():
+    s = Sphere([0.0, 0.0], 1.0)
+    with pytest.raises(ValueError, match=r"shape \(\.\.\., 2\)"):
+        s(torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=r"non-finite entry nan at index \(2, 1\)"):
+        s(torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, float("nan")]]))
+    with pytest.raises(ValueError, match="floating-point"):
+        s(torch.zeros(4, 2, dtype=torch.int64))

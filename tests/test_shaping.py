@@ -1,0 +1,215 @@
+"""CASF shaping: metric properties, the Woodbury solve, directional gating and the barrier guarantee."""
+
+import math
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from casf import CASF, Box, InsideBox, Sphere
+from casf.shaping.linalg import psd_solve, unrolled_psd_solve
+
+F64 = torch.float64
+
+
+@st.composite
+def scenes(draw, max_obstacles=6):
+    """Random spheres in D dimensions, a CASF over them, and states outside every sphere."""
+    dim = draw(st.sampled_from([2, 3, 7]))
+    k = draw(st.integers(1, max_obstacles))
+    seed = draw(st.integers(0, 2**31 - 1))
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.randn(k, dim, generator=g, dtype=F64)
+    radii = 0.2 + 0.3 * torch.rand(k, generator=g, dtype=F64)
+    schedule = draw(st.sampled_from(["paper", "barrier"]))
+    alpha = draw(st.floats(0.05, 30.0)) if schedule == "paper" else draw(st.floats(0.02, 1.0))
+    beta = draw(st.floats(-0.8, 3.0))
+    kappa = draw(st.floats(0.5, 50.0))
+    directional = draw(st.booleans())
+    shaper = CASF(Sphere(centres, radii), kappa=kappa, alpha=alpha, beta=beta, schedule=schedule, directional=directional)
+    x = torch.randn(256, dim, generator=g, dtype=F64) * 1.5
+    x = x[(torch.cdist(x, centres) - radii > 0.02).all(-1)]  # outside and off the boundary
+    v = torch.randn(x.shape, generator=g, dtype=F64)
+    return shaper, x, v
+
+
+@given(scenes())
+def test_metric_is_symmetric_positive_definite_and_solves(scene):
+    shaper, x, v = scene
+    u = shaper(x, v)
+    m = shaper.metric(x, v)
+    assert torch.allclose(m, m.mT)
+    assert (torch.linalg.eigvalsh(m) > 0).all()
+    residual = (m @ u.unsqueeze(-1)).squeeze(-1) - v
+    assert residual.abs().max() <= 1e-8 * (1 + m.abs().amax((-2, -1)).max())
+
+
+@given(scenes())
+def test_matches_a_dense_solve(scene):
+    shaper, x, v = scene
+    m = shaper.metric(x, v)
+    assert torch.allclose(shaper(x, v), torch.linalg.solve(m, v.unsqueeze(-1)).squeeze(-1), atol=1e-8)
+
+
+@given(scenes())
+def test_identity_far_from_constraints(scene):
+    shaper, _, v = scene
+    kappa = shaper.kappa.min().item()
+    centres = shaper.constraints.fields[0].center
+    far = centres.mean(0) + (centres.norm(dim=-1).max() + 1.0 + 5 / math.sqrt(kappa)) * torch.nn.functional.normalize(v, dim=-1)
+    assert torch.allclose(shaper(far, v), v, atol=1e-6)
+
+
+@given(st.integers(0, 10_000), st.sampled_from(["paper", "barrier"]), st.floats(-0.8, 3.0))
+def test_approach_speed_never_grows_with_one_constraint(seed, schedule, beta):
+    g = torch.Generator().manual_seed(seed)
+    sphere = Sphere([0.0, 0.0, 0.0], 0.5)
+    shaper = CASF(sphere, kappa=5.0, beta=beta, schedule=schedule)
+    x = torch.randn(512, 3, generator=g, dtype=F64)
+    v = torch.randn(512, 3, generator=g, dtype=F64)
+    d, n = sphere.distance_and_gradient(x)
+    approach, shaped = (v * n).sum(-1), (shaper(x, v) * n).sum(-1)
+    inward = approach < 0
+    assert (shaped[inward].abs() <= approach[inward].abs() + 1e-12).all()
+    assert (shaped * approach >= -1e-12).all()  # never reversed either
+    if schedule == "barrier":  # |ṽ·n| <= |v·n| d / (d + w α0) outside
+        out = inward & (d > 0)
+        w = torch.exp(-5.0 * d.clamp_min(0) ** 2)
+        bound = approach.abs() * d / (d + w * 0.1)
+        assert (shaped[out].abs() <= bound[out] + 1e-12).all()
+
+
+@given(scenes())
+def test_directional_mode_leaves_departing_velocity_unchanged(scene):
+    shaper, x, _ = scene
+    directional = CASF(shaper.constraints.fields[0], kappa=shaper.kappa, alpha=shaper.alpha, beta=shaper.beta,
+                       schedule=shaper.schedule, directional=True)
+    d, n = shaper.constraints(x)
+    # a velocity that departs from or slides along every constraint: the normal of the nearest, minus inward parts
+    v = n[torch.arange(len(x)), d.argmin(-1)]
+    departing = ((n @ v.unsqueeze(-1)).squeeze(-1) >= 0).all(-1)
+    assert torch.equal(directional(x[departing], v[departing]), v[departing])
+    tangential = torch.stack([-v[:, 1], v[:, 0], *v[:, 2:].T], -1) if x.shape[-1] == 2 else None
+    if tangential is not None and len(shaper.constraints.fields[0].radius) == 1:
+        assert torch.allclose(directional(x, tangential), tangential)
+
+
+@given(st.sampled_from([(), (7,), (3, 5)]), st.integers(0, 1000), st.sampled_from([1, 2, 5]))
+def test_batch_shapes_give_the_same_per_sample_answers(batch, seed, k):
+    g = torch.Generator().manual_seed(seed)
+    shaper = CASF(Sphere(torch.randn(k, 2, generator=g, dtype=F64), 0.3), schedule="barrier", directional=seed % 2 == 0)
+    x = torch.randn(*batch, 2, generator=g, dtype=F64)
+    v = torch.randn(*batch, 2, generator=g, dtype=F64)
+    u = shaper(x, v)
+    assert u.shape == x.shape
+    each = torch.stack([shaper(a, b) for a, b in zip(x.reshape(-1, 2), v.reshape(-1, 2))]) if x.dim() > 1 else u
+    assert torch.allclose(u.reshape(-1, 2), each.reshape(-1, 2))
+
+
+def test_float32_and_float64_agree():
+    g = torch.Generator().manual_seed(0)
+    fields = [Sphere(torch.randn(4, 3, generator=g, dtype=F64), 0.3), InsideBox([-3, -3, -3], [3, 3, 3])]
+    x, v = torch.randn(1000, 3, generator=g, dtype=F64), torch.randn(1000, 3, generator=g, dtype=F64)
+    for schedule in ("paper", "barrier"):
+        shaper = CASF(fields, schedule=schedule)
+        u64, u32 = shaper(x, v), shaper(x.float(), v.float())
+        assert u32.dtype == torch.float32
+        assert torch.allclose(u32.double(), u64, atol=1e-4, rtol=1e-4)
+
+
+def test_inside_an_obstacle_the_result_is_finite_and_does_not_push_further_in():
+    sphere = Sphere([0.0, 0.0], 1.0)
+    x = torch.tensor([[0.5, 0.0], [0.0, -0.2], [0.0, 0.0]], dtype=F64)
+    v = torch.tensor([[-1.0, 0.3], [0.0, 1.0], [1.0, 1.0]], dtype=F64)
+    for schedule in ("paper", "barrier"):
+        u = CASF(sphere, schedule=schedule)(x, v)
+        assert torch.isfinite(u).all()
+    u = CASF(sphere, schedule="barrier")(x, v)
+    n = sphere.gradient(x)
+    assert ((u * n).sum(-1) >= -1e-12).all()  # blocked: no inward motion at all
+
+
+def test_k_greater_than_d_exact_when_constraints_are_blocked():
+    # a corner of a box one must stay inside, plus an obstacle touching it: 5 constraints in 2-D, 2 blocked
+    fields = [InsideBox([0.0, 0.0], [4.0, 4.0]), Sphere([2.0, 2.0], 0.5)]
+    shaper = CASF(fields, schedule="barrier")
+    x = torch.tensor([[0.0, 0.0], [0.0, 1.0]], dtype=F64)
+    v = torch.tensor([[-1.0, -2.0], [-1.0, 0.5]], dtype=F64)
+    u = shaper(x, v)
+    assert torch.allclose(u[0], torch.zeros(2, dtype=F64), atol=1e-14)  # both walls blocked
+    assert abs(u[1, 0].item()) <= 1e-14 and u[1, 1] > 0  # slides along the wall x = 0
+
+
+@pytest.mark.parametrize("margin, floor", [(1e-9, 0.0), (0.0, -1e-13)])
+def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_not(margin, floor):
+    """Persistent pushes into two spheres and a box for 1,500 Euler steps at 0.9 of the documented step.
+
+    With margin 0 the distance decays geometrically to the rounding of |x − c| − r (~1e-16);
+    a margin of 1e-9 keeps it strictly positive.
+    """
+    g = torch.Generator().manual_seed(7)
+    obstacles = [Sphere(torch.tensor([[0.0, 0.0], [1.2, 0.4]], dtype=F64), torch.tensor([0.5, 0.3], dtype=F64)),
+                 Box([-0.6, 1.2], [0.3, 0.2])]
+    barrier = CASF(obstacles, schedule="barrier", margin=margin)
+    paper = CASF(obstacles, schedule="paper")
+    start = torch.randn(1000, 2, generator=g, dtype=F64) * 2.0
+    start = start[(barrier.constraints(start)[0] > 0.05).all(-1)]
+    target = torch.randn(len(start), 2, generator=g, dtype=F64) * 0.3  # aimed at the obstacles
+    speed = 1.0
+    dt = 0.9 * barrier.euler_step_bound / (speed / barrier.tangent_floor)
+    for shaper, expect_safe in ((barrier, True), (paper, False)):
+        x = start.clone()
+        min_d = torch.full((len(x),), math.inf, dtype=F64)
+        for _ in range(1500):
+            push = torch.nn.functional.normalize(target - x, dim=-1) * speed  # a persistent inward push
+            x = x + dt * shaper(x, push)
+            min_d = torch.minimum(min_d, barrier.constraints(x)[0].min(-1).values)
+        if expect_safe:
+            assert (min_d > floor).all(), f"{int((min_d <= floor).sum())} rollouts crossed, min d = {min_d.min():.3g}"
+        else:
+            assert (min_d < 0).any()
+
+
+def test_euler_step_bound():
+    assert CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=0.1, kappa=20.0).euler_step_bound == 0.1
+    steep = CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=1.0, kappa=100.0).euler_step_bound
+    d = torch.linspace(0, 1, 100001, dtype=F64)
+    assert 0 < steep <= (d + torch.exp(-100 * d**2)).min().item()
+    assert CASF(Sphere([0.0, 0.0], 1.0)).euler_step_bound == math.inf
+
+
+def test_psd_solve_matches_lapack_and_drops_dependent_rows():
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 5, 8):
+        a = torch.randn(64, n, n, generator=g, dtype=F64)
+        a = a @ a.mT + 0.1 * torch.eye(n, dtype=F64)
+        b = torch.randn(64, n, 3, generator=g, dtype=F64)
+        assert torch.allclose(psd_solve(a, b), torch.linalg.solve(a, b), atol=1e-9)
+        assert torch.allclose(unrolled_psd_solve(a, b), torch.linalg.solve(a, b), atol=1e-9)
+    u = torch.randn(4, 2, generator=g, dtype=F64)
+    rank2 = torch.cat([u, u[:, :1] + u[:, 1:]], -1)  # (4, 3) of rank 2
+    a = rank2.T @ rank2
+    b = a @ torch.randn(3, 1, generator=g, dtype=F64)  # consistent
+    x = psd_solve(a, b)
+    assert torch.isfinite(x).all() and torch.allclose(a @ x, b, atol=1e-9)
+
+
+def test_bad_input_errors():
+    shaper = CASF(Sphere([0.0, 0.0], 0.5))
+    with pytest.raises(ValueError, match="same shape"):
+        shaper(torch.zeros(3, 2), torch.zeros(4, 2))
+    with pytest.raises(ValueError, match=r"v has a non-finite entry inf at index \(1, 0\)"):
+        shaper(torch.zeros(3, 2), torch.tensor([[0.0, 0.0], [math.inf, 0.0], [0.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"x must have shape \(\.\.\., 2\)"):
+        shaper(torch.zeros(3, 3), torch.zeros(3, 3))
+    with pytest.raises(ValueError, match="dtype and device"):
+        shaper(torch.zeros(3, 2), torch.zeros(3, 2, dtype=F64))
+    with pytest.raises(ValueError, match="beta must be > -1"):
+        CASF(Sphere([0.0, 0.0], 0.5), beta=-1.0)
+    with pytest.raises(ValueError, match="schedule must be one of"):
+        CASF(Sphere([0.0, 0.0], 0.5), schedule="magic")
+    with pytest.raises(ValueError, match="one entry per constraint"):
+        CASF([Sphere([0.0, 0.0], 0.5), Box([1.0, 1.0], [0.1, 0.1])], kappa=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match="needs the velocity"):
+        CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))
