@@ -8,7 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from casf import CASF, Box, InsideBox, Sphere
-from casf.shaping.linalg import psd_solve, unrolled_psd_solve
+from casf.shaping.linalg import solve_psd_entries
 
 F64 = torch.float64
 
@@ -179,6 +179,14 @@ def test_euler_step_bound():
     assert CASF(Sphere([0.0, 0.0], 1.0)).euler_step_bound == math.inf
 
 
+def psd_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """solve_psd_entries on batch-first tensors a (..., n, n), b (..., n, r)."""
+    n = a.shape[-1]
+    at, bt = a.movedim((-2, -1), (0, 1)), b.movedim((-2, -1), (0, 1))
+    x = solve_psd_entries([[at[i, j] for j in range(i + 1)] for i in range(n)], list(bt))
+    return torch.stack(x).movedim((0, 1), (-2, -1))
+
+
 def test_psd_solve_matches_lapack_and_drops_dependent_rows():
     g = torch.Generator().manual_seed(0)
     for n in (1, 2, 5, 8):
@@ -186,7 +194,6 @@ def test_psd_solve_matches_lapack_and_drops_dependent_rows():
         a = a @ a.mT + 0.1 * torch.eye(n, dtype=F64)
         b = torch.randn(64, n, 3, generator=g, dtype=F64)
         assert torch.allclose(psd_solve(a, b), torch.linalg.solve(a, b), atol=1e-9)
-        assert torch.allclose(unrolled_psd_solve(a, b), torch.linalg.solve(a, b), atol=1e-9)
     u = torch.randn(4, 2, generator=g, dtype=F64)
     rank2 = torch.cat([u, u[:, :1] + u[:, 1:]], -1)  # (4, 3) of rank 2
     a = rank2.T @ rank2

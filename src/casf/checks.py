@@ -7,6 +7,7 @@ a silent NaN.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -51,7 +52,7 @@ def check_points(x: Tensor, dim: int, name: str = "x") -> None:
 
 def check_finite(x: Tensor, name: str) -> None:
     """Raise naming the first non-finite entry of ``x`` (one reduction on the happy path)."""
-    if bool(torch.isfinite(x.sum())):
+    if math.isfinite(x.sum().item()):
         return
     bad = ~torch.isfinite(x)
     if not bad.any():  # the sum overflowed, the entries are fine

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import torch
 from torch import Tensor, nn
 
 from casf.checks import check_finite, check_points, check_same_shape
@@ -22,13 +21,11 @@ class ConstraintHandler(nn.Module):
 
     Args:
         fields: one distance field or a list of them (None for handlers that need none).
-        compile: run ``_shape`` through ``torch.compile`` (dynamic shapes), compiled on first call.
     """
 
-    def __init__(self, fields: DistanceField | Sequence[DistanceField] | None = None, *, compile: bool = False):
+    def __init__(self, fields: DistanceField | Sequence[DistanceField] | None = None):
         super().__init__()
         self.constraints = FieldStack(fields) if fields is not None else None
-        self._kernel = torch.compile(self._shape, dynamic=True) if compile else self._shape
 
     @property
     def dim(self) -> int | None:
@@ -43,7 +40,7 @@ class ConstraintHandler(nn.Module):
             check_finite(x, "x")
         check_same_shape(x, v)
         check_finite(v, "v")
-        return self._kernel(x, v)
+        return self._shape(x, v)
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         raise NotImplementedError

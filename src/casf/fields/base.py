@@ -82,6 +82,14 @@ class DistanceField(nn.Module):
         d, g = self._distance_and_gradient(x)
         return d.unsqueeze(-1), g.unsqueeze(-2)
 
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        """Batch-last components for the shaping kernels: xt (D, B) -> d (K, B), ∇d (K, D, B).
+
+        Default: the batch-first kernel, transposed. Fields on hot paths override it.
+        """
+        d, g = self._components(xt.T)
+        return d.T, g.permute(1, 2, 0)
+
 
 def nearest_component(d: Tensor, g: Tensor) -> tuple[Tensor, Tensor]:
     """The minimum over components: d (..., K), g (..., K, D) -> (...), (..., D)."""
@@ -99,25 +107,24 @@ def autograd_distance_and_gradient(distance, x: Tensor) -> tuple[Tensor, Tensor]
     return d.detach(), g
 
 
-def unit_or_fallback(v: Tensor, fallback: Tensor) -> tuple[Tensor, Tensor]:
-    """v / ‖v‖ along the last axis, and ‖v‖; ``fallback`` (broadcastable unit vector) where ‖v‖ is 0.
+def unit_or_fallback(v: Tensor, fallback: Tensor | None = None, dim: int = -1) -> tuple[Tensor, Tensor]:
+    """v / ‖v‖ along axis ``dim``, and ‖v‖; ``fallback`` (a broadcastable unit vector, None: e_0) where ‖v‖ is 0.
 
-    Arithmetic rather than boolean masking (boolean kernels are ~10× slower on CPU):
-    below the threshold τ the unit vector is blended towards ``fallback``, exactly
-    ``fallback`` at v = 0. Neither the value nor its autograd gradient is NaN.
+    Arithmetic rather than boolean masking (boolean kernels, and ``vector_norm`` over a
+    non-last axis, are one to three orders of magnitude slower on CPU): below τ = √tiny
+    the norm is τ and the direction blends to ``fallback``, exactly ``fallback`` at v = 0.
+    Neither the value nor its autograd gradient is NaN.
     """
-    norm = torch.linalg.vector_norm(v, dim=-1, keepdim=True)
-    tau = torch.finfo(v.dtype).tiny ** 0.5
-    degenerate = (1.0 - norm / tau).clamp_min(0.0)  # 1 at v = 0, 0 for ‖v‖ >= τ
-    unit = v / norm.clamp_min(tau) + degenerate * fallback.to(v)
-    return unit, norm.squeeze(-1)
-
-
-def first_axis(dim: int, like: Tensor) -> Tensor:
-    """The unit vector e_0 in R^dim with the dtype and device of ``like``."""
-    e = torch.zeros(dim, dtype=like.dtype, device=like.device)
-    e[0] = 1.0
-    return e
+    square = (v * v).sum(dim, keepdim=True)
+    tau2 = torch.finfo(v.dtype).tiny
+    norm = square.clamp_min(tau2).sqrt()
+    degenerate = (1.0 - square / tau2).clamp_min(0.0)  # 1 at v = 0, 0 for ‖v‖ >= τ
+    unit = v / norm
+    if fallback is None:
+        unit.narrow(dim, 0, 1).add_(degenerate)
+    else:
+        unit = unit + degenerate * fallback.to(v)
+    return unit, (norm * (1.0 - degenerate)).squeeze(dim)
 
 
 def perpendicular_unit(axis: Tensor) -> Tensor:

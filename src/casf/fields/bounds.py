@@ -58,6 +58,10 @@ class InsideBox(DistanceField):
         d = torch.cat([x - self.lower.to(x), self.upper.to(x) - x], dim=-1)  # (..., 2D)
         return d, self.face_normals.to(x).expand(*d.shape, self.dim)
 
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        d = torch.cat([xt - self.lower.to(xt).unsqueeze(-1), self.upper.to(xt).unsqueeze(-1) - xt])  # (2D, B)
+        return d, self.face_normals.to(xt).unsqueeze(-1).expand(2 * self.dim, self.dim, xt.shape[-1])
+
 
 class JointLimits(InsideBox):
     """Joint limits lower <= q <= upper: the distance to the nearest limit, negative beyond it.

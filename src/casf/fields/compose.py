@@ -50,13 +50,22 @@ class FieldStack(nn.Module):
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Distances (..., K) and unit normals (..., K, D) of every component (no input checks)."""
-        parts = [f._components(x) for f in self.fields]
+        return self._stack([f._components(x) for f in self.fields], axis=-1)
+
+    def transposed(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        """Batch last: xt (D, B) -> distances (K, B), unit normals (K, D, B)."""
+        return self._stack([f._components_t(xt) for f in self.fields], axis=0)
+
+    def _stack(self, parts: list[tuple[Tensor, Tensor]], axis: int) -> tuple[Tensor, Tensor]:
+        """Concatenate components along ``axis`` of d (the component axis); normalise non-unit gradients."""
+        normal_axis = -2 if axis == -1 else 0
         if len(parts) == 1:
             d, g = parts[0]
         else:
-            d, g = torch.cat([d for d, _ in parts], dim=-1), torch.cat([g for _, g in parts], dim=-2)
+            d, g = torch.cat([d for d, _ in parts], dim=axis), torch.cat([g for _, g in parts], dim=normal_axis)
         if not self.unit_gradient:
-            g = g / torch.linalg.vector_norm(g, dim=-1, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
+            d_axis = -1 if axis == -1 else 1
+            g = g / torch.linalg.vector_norm(g, dim=d_axis, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
         return d, g
 
 

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor
 
 from casf.checks import as_parameter, require_positive
-from casf.fields.base import DistanceField, first_axis, perpendicular_unit, unit_or_fallback
+from casf.fields.base import DistanceField, perpendicular_unit, unit_or_fallback
 
 
 class Primitive(DistanceField):
@@ -107,8 +107,13 @@ class Sphere(Primitive):
 
     def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:
         diff = x.unsqueeze(-2) - self._p("center", x)  # (..., K, D)
-        n, dist = unit_or_fallback(diff, first_axis(self.dim, x))
+        n, dist = unit_or_fallback(diff)
         return dist - self._p("radius", x), n
+
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        diff = xt.unsqueeze(0) - self._p("center", xt).unsqueeze(-1)  # (K, D, B)
+        n, dist = unit_or_fallback(diff, dim=1)
+        return dist - self._p("radius", xt).unsqueeze(-1), n
 
 
 def box_distance(p: Tensor, half: Tensor) -> tuple[Tensor, Tensor]:
@@ -119,15 +124,12 @@ def box_distance(p: Tensor, half: Tensor) -> tuple[Tensor, Tensor]:
 
     Shapes: p (..., D), half broadcastable to p; returns (...), (..., D).
     """
-    sign = torch.where(p >= 0, 1.0, -1.0).to(p)
+    sign = (2.0 * p.sign() + 1.0).sign()  # sign with sign(0) = +1
     q = p.abs() - half
-    outside = q.clamp_min(0.0)
-    out_dir, out_norm = unit_or_fallback(outside, torch.zeros_like(outside))
     q_max, face = q.max(dim=-1, keepdim=True)
-    d = out_norm + q_max.squeeze(-1).clamp_max(0.0)
     inside_dir = torch.zeros_like(q).scatter_(-1, face, 1.0)
-    g = sign * torch.where((out_norm > 0).unsqueeze(-1), out_dir, inside_dir)
-    return d, g
+    direction, out_norm = unit_or_fallback(q.clamp_min(0.0), inside_dir)  # inside_dir where q <= 0
+    return out_norm + q_max.squeeze(-1).clamp_max(0.0), sign * direction
 
 
 class Box(Primitive):
@@ -248,3 +250,8 @@ class HalfSpace(Primitive):
         n = self._p("normal", x)  # (K, D)
         d = x @ n.mT - self._p("offset", x)  # (..., K)
         return d, n.expand(*d.shape, self.dim)
+
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        n = self._p("normal", xt)  # (K, D)
+        d = n @ xt - self._p("offset", xt).unsqueeze(-1)  # (K, B)
+        return d, n.unsqueeze(-1).expand(*n.shape, xt.shape[-1])

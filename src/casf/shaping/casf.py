@@ -60,12 +60,14 @@ class CASF(ConstraintHandler):
             in float64 after long pushes); a margin of 1e-9 makes d > 0 strict.
         gate_width: the approach cosine at which the gate is fully open.
         tangent_floor: lower bound of c = 1 + Σ w β.
-        compile: run the kernel through ``torch.compile``.
+        compile: run the two stages (fields and gains; the solve) through ``torch.compile``
+            with dynamic batch size. Compiled separately on purpose: fused into one graph,
+            inductor recomputes the normals inside every entry of the D×D system (6× slower).
 
     Example:
         >>> shaper = CASF(Sphere([0.0, 0.0], 0.3), schedule="barrier")
         >>> shaper(torch.tensor([[-0.5, 0.0]]), torch.tensor([[1.0, 0.0]]))  # slowed head-on
-        tensor([[0.5946, 0.0000]])
+        tensor([[0.8166, 0.0000]])
     """
 
     def __init__(
@@ -84,7 +86,7 @@ class CASF(ConstraintHandler):
     ):
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
-        super().__init__(fields, compile=compile)
+        super().__init__(fields)
         self.schedule = schedule
         self.directional = bool(directional)
         if not 0.0 < gate_width <= 1.0:
@@ -98,6 +100,8 @@ class CASF(ConstraintHandler):
         self.tangent_floor = float(tangent_floor)
         defaults = DEFAULTS[schedule]
         k = self.constraints.num_components
+        self._front = torch.compile(self._front_t, dynamic=True) if compile else self._front_t
+        self._solve = torch.compile(apply_inverse_metric, dynamic=True) if compile else apply_inverse_metric
         self.register_buffer("kappa", self._per_constraint(kappa, "kappa", k))
         self.register_buffer("alpha", self._per_constraint(defaults["alpha"] if alpha is None else alpha, "alpha", k))
         self.register_buffer("beta", self._per_constraint(defaults["beta"] if beta is None else beta, "beta", k))
@@ -121,36 +125,60 @@ class CASF(ConstraintHandler):
         return min(barrier_step_bound(a, k) for a, k in zip(self.alpha.tolist(), self.kappa.tolist()))
 
     def gains(self, x: Tensor, v: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """(d, n, ρ, c): distances (..., K) (less the margin), normals (..., K, D), blocking ρ_k ∈ [0, 1] (..., K), c (...).
+        """(d, n, ρ, c), batch first: distances (..., K) less the margin, unit normals (..., K, D),
+        blocking ρ_k ∈ [0, 1] (..., K) and c (...).
 
         ρ_k = g_k / (1 + g_k), g_k = w_k (α_k − β_k)⁺ / c; ρ = 1 means motion along −n_k is stopped.
         ``v`` is required in directional mode.
         """
-        d, n = self.constraints(x)
-        if self.margin:
-            d = d - self.margin
-        kappa, alpha, beta = self.kappa.to(d), self.alpha.to(d), self.beta.to(d)
-        w = gaussian_influence(d, kappa)
-        if self.directional:
-            if v is None:
-                raise ValueError("directional CASF needs the velocity v: call metric(x, v)")
-            speed = torch.linalg.vector_norm(v, dim=-1, keepdim=True).clamp_min(torch.finfo(v.dtype).tiny)
-            cos_approach = -(n @ v.unsqueeze(-1)).squeeze(-1) / speed
-            w = w * approach_gate(cos_approach, self.gate_width)
-        c = (1.0 + (w * beta).sum(-1)).clamp_min(self.tangent_floor)
-        p, q = normal_stiffness_ratio(d, alpha, self.schedule)
-        excess = w * (p - beta * q).clamp_min(0.0)  # w (α − β)⁺ q
-        rho = excess / (excess + c.unsqueeze(-1) * q).clamp_min(torch.finfo(d.dtype).tiny)
-        return d, n, rho, c
-
-    def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
-        """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
         check_points(x, self.dim, "x")
         if v is not None:
             check_same_shape(x, v)
+        elif self.directional:
+            raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
+        xt, vt = _batch_last(x), None if v is None else _batch_last(v)
+        d, n = self.constraints.transposed(xt)
+        rho, c = self._gains_t(d, n, vt)
+        batch = x.shape[:-1]
+        return (
+            (d - self.margin).T.reshape(*batch, -1),
+            n.permute(2, 0, 1).reshape(*batch, *n.shape[:2]),
+            rho.T.reshape(*batch, -1),
+            c.reshape(batch),
+        )
+
+    def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
+        """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
         _, n, rho, c = self.gains(x, v)
         return dense_metric(n, rho, c)
 
+    def _gains_t(self, d: Tensor, n: Tensor, v: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Batch last: d (K, B), n (K, D, B), v (D, B) -> ρ (K, B), c (B)."""
+        if self.margin:
+            d = d - self.margin
+        kappa, alpha, beta = self.kappa.to(d)[:, None], self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (K, 1)
+        w = gaussian_influence(d, kappa)
+        if self.directional:
+            speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
+            w = w * approach_gate(-(n * v).sum(1) / speed, self.gate_width)
+        c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
+        p, q = normal_stiffness_ratio(d, alpha, self.schedule)
+        excess = w * (p - beta * q).clamp_min(0.0)  # w (α − β)⁺ q
+        rho = excess / (excess + c * q).clamp_min(torch.finfo(d.dtype).tiny)
+        return rho, c
+
+    def _front_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Batch last: xt, vt (D, B) -> normals (K, D, B), ρ (K, B), c (B)."""
+        d, n = self.constraints.transposed(xt)
+        rho, c = self._gains_t(d, n, vt)
+        return n, rho, c
+
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
-        _, n, rho, c = self.gains(x, v)
-        return apply_inverse_metric(v, n, rho, c)
+        vt = _batch_last(v)
+        n, rho, c = self._front(_batch_last(x), vt)
+        return self._solve(vt, n, rho, c).T.reshape(x.shape)
+
+
+def _batch_last(x: Tensor) -> Tensor:
+    """(..., D) -> (D, B), contiguous."""
+    return x.reshape(-1, x.shape[-1]).T.contiguous()

@@ -1,13 +1,16 @@
-"""Batched solves of many tiny symmetric positive semi-definite systems.
+"""Batched solves of many tiny symmetric positive semi-definite systems, batch last.
 
-LAPACK's batched routines spend most of their time on per-matrix overhead when
-the matrices are 1×1 to 8×8. Here the factorisation is unrolled over the
-matrix size with the batch as the contiguous last axis, so every operation
-runs over the whole batch at once (and the lot fuses under ``torch.compile``).
-It also handles the semi-definite case the shaping needs: a pivot that
-vanishes (a constraint whose normal depends on earlier ones) drops that
-unknown instead of dividing by zero. Masks are arithmetic, not boolean:
-boolean kernels are an order of magnitude slower on the CPU builds measured.
+LAPACK's batched routines, and PyTorch's kernels on tensors whose last axes are
+2 to 8 long, spend most of their time on per-matrix overhead. Here a matrix is a
+list of its lower-triangle entries, each a tensor over the whole batch (batch
+axis last, contiguous), and the Cholesky factorisation is unrolled over the
+matrix size: every operation is one elementwise pass over the batch, and the
+lot fuses into one loop under ``torch.compile``. Masks are arithmetic, not
+boolean (boolean kernels are an order of magnitude slower on the CPUs measured).
+
+A pivot that vanishes (a constraint whose normal depends on earlier ones)
+drops that unknown instead of dividing by zero — the semi-definite case the
+shaping needs when several constraints are blocked at once.
 """
 
 from __future__ import annotations
@@ -15,58 +18,46 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+Entries = list[list[Tensor]]  # a[i][j] for j <= i, each of shape (...)
 
-SMALL_BATCH = 256  # below this many systems LAPACK's per-call cost beats the unrolled loop
 
+def solve_psd_entries(a: Entries, b: list[Tensor]) -> list[Tensor]:
+    """x with A x = b for symmetric PSD A given by its lower entries a[i][j] (j <= i).
 
-def psd_solve(A: Tensor, B: Tensor) -> Tensor:
-    """X with A X = B for symmetric PSD A (..., n, n) and B (..., n, r).
+    Shapes: every a[i][j] is (...); b[i] is (..., ) or (r, ...) for r right-hand sides
+    (broadcasting against the entries). Returns x[i] shaped like b[i].
 
-    Small batches go to LAPACK's Cholesky (a few µs per call); large batches, and
-    any batch LAPACK finds not positive definite, to :func:`unrolled_psd_solve`.
+    A = L Lᵀ column by column; a pivot p_j = A_jj − Σ_{k<j} L_jk² <= 64·eps·A_jj
+    marks unknown j as dependent on the earlier ones: x_j = 0 and L's column j
+    is e_j. For a consistent system (b in the range of A) the result is an
+    exact solution; for definite A, the solution.
     """
-    if A.shape[:-2].numel() <= SMALL_BATCH:
-        factor, info = torch.linalg.cholesky_ex(A)
-        if not bool(info.any()):
-            return torch.cholesky_solve(B, factor)
-    return unrolled_psd_solve(A, B)
-
-
-def unrolled_psd_solve(A: Tensor, B: Tensor) -> Tensor:
-    """X with A X = B for symmetric PSD A (..., n, n) and B (..., n, r), dropping dependent unknowns.
-
-    A = L Lᵀ is factorised column by column. A pivot p_j = A_jj − Σ_{k<j} L_jk²
-    that is <= 64·eps·A_jj marks unknown j as linearly dependent on the earlier
-    ones: X_j is set to 0 and L's column j to e_j. For a consistent system (B in
-    the range of A) the result is an exact solution; for definite A, the solution.
-    """
-    n = A.shape[-1]
-    eps = 64 * torch.finfo(A.dtype).eps
-    At = A.movedim((-2, -1), (0, 1)).contiguous()  # (n, n, ...)
-    Bt = B.movedim((-2, -1), (0, 1)).contiguous()  # (n, r, ...)
-    below = torch.ones(n, n, dtype=A.dtype, device=A.device).tril(-1)  # below[i, j] = 1 if i > j
-    below = below.reshape(n, n, *([1] * (At.ndim - 2)))
-    cols: list[Tensor] = []  # column j of L below the diagonal, (n, ...)
-    inv_diag: list[Tensor] = []  # 1 / L_jj, or 0 for a dropped unknown, (...)
+    n = len(a)
+    eps = 64 * torch.finfo(a[0][0].dtype).eps
+    low: Entries = [[a[0][0]] * (i + 1) for i in range(n)]  # L_ij, j < i
+    inv_diag: list[Tensor] = []  # 1 / L_jj, 0 for a dropped unknown
     for j in range(n):
-        a = At[:, j]
+        pivot = a[j][j]
         for k in range(j):
-            a = a - cols[k] * cols[k][j]
-        pivot = a[j]
-        keep = (pivot - eps * At[j, j]).sign().clamp_min(0.0)  # 1 if independent else 0
+            pivot = pivot - low[j][k] * low[j][k]
+        keep = (pivot - eps * a[j][j]).sign().clamp_min(0.0)
         inv = keep * (pivot * keep + (1.0 - keep)).rsqrt()
-        cols.append(a * inv * below[:, j])
         inv_diag.append(inv)
-    y: list[Tensor] = []  # forward substitution L Y = B
-    for j in range(n):
-        r = Bt[j]
-        for k in range(j):
-            r = r - cols[k][j] * y[k]
-        y.append(r * inv_diag[j])
-    x: list[Tensor] = [Bt[0]] * n  # back substitution Lᵀ X = Y
-    for j in reversed(range(n)):
-        r = y[j]
-        for k in range(j + 1, n):
-            r = r - cols[j][k] * x[k]
-        x[j] = r * inv_diag[j]
-    return torch.stack(x).movedim((0, 1), (-2, -1))
+        for i in range(j + 1, n):
+            t = a[i][j]
+            for k in range(j):
+                t = t - low[i][k] * low[j][k]
+            low[i][j] = t * inv
+    y: list[Tensor] = []  # L y = b
+    for i in range(n):
+        t = b[i]
+        for k in range(i):
+            t = t - low[i][k] * y[k]
+        y.append(t * inv_diag[i])
+    x: list[Tensor] = list(y)  # Lᵀ x = y
+    for i in reversed(range(n)):
+        t = y[i]
+        for k in range(i + 1, n):
+            t = t - low[k][i] * x[k]
+        x[i] = t * inv_diag[i]
+    return x

@@ -1,11 +1,11 @@
-"""The CASF metric in its factored form, and ṽ = M⁻¹ v without forming or inverting M.
+"""The CASF metric in factored form, and ṽ = M⁻¹ v without forming or inverting M.
 
 With K constraints of unit normals n_k, influence w_k and stiffnesses α_k, β_k,
 
     M = I + Σ_k w_k [α_k n_k n_kᵀ + β_k (I − n_k n_kᵀ)] = c (I + N diag(g) Nᵀ),
     c = 1 + Σ_k w_k β_k,   g_k = w_k (α_k − β_k) / c.
 
-Everything below is written with ρ_k = g_k / (1 + g_k) ∈ [0, 1] instead of g_k:
+Everything is written with ρ_k = g_k / (1 + g_k) ∈ [0, 1] instead of g_k:
 ρ = 0 is "no effect", ρ = 1 is "blocked" (g = ∞, the barrier at d = 0), and
 both are exact. With m_k = √ρ_k n_k and Λ = diag(1 − ρ), Woodbury gives
 
@@ -13,10 +13,14 @@ both are exact. With m_k = √ρ_k n_k and Λ = diag(1 − ρ), Woodbury gives
 
 a K×K system with unit diagonal and bounded entries, even where g = ∞. For
 K > D the ``EXACT`` (= 2) constraints of largest ρ take this exact route and
-the rest enter a D×D matrix B = I + Σ_rest g_k n_k n_kᵀ, and the identity
-becomes H⁻¹ = B⁻¹ − B⁻¹Mₛ (Λ + MₛᵀB⁻¹Mₛ)⁻¹ MₛᵀB⁻¹. B is finite unless more
-than two constraints are blocked at one state (a third one gets the stiffness
-1/eps: its inward speed is then eps·‖v‖ rather than 0).
+the rest enter a D×D matrix B = I + Σ_rest g_k n_k n_kᵀ:
+H⁻¹ = B⁻¹ − B⁻¹Mₛ (Λ + MₛᵀB⁻¹Mₛ)⁻¹ MₛᵀB⁻¹. B is finite unless more than two
+constraints are blocked at one state (a third one gets the stiffness 1/eps: its
+inward speed is then eps·‖v‖ rather than 0).
+
+The solve runs *batch last*: v (D, B), normals (K, D, B), ρ (K, B), c (B),
+so that every operation is a contiguous pass over the batch (see
+:mod:`casf.shaping.linalg`).
 """
 
 from __future__ import annotations
@@ -24,55 +28,71 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from casf.shaping.linalg import psd_solve
-
+from casf.shaping.linalg import solve_psd_entries
 
 EXACT = 2  # constraints on the exact (compliance) route when K > D
 
 
 def _stiffness(rho: Tensor) -> Tensor:
     """g = ρ / (1 − ρ), capped at 1/eps where ρ = 1."""
-    eps = torch.finfo(rho.dtype).eps
-    return rho / (1.0 - rho).clamp_min(eps)
-
-
-def _identity_plus_outer(normals: Tensor, g: Tensor) -> Tensor:
-    """I + Σ_k g_k n_k n_kᵀ: normals (..., K, D), g (..., K) -> (..., D, D)."""
-    eye = torch.eye(normals.shape[-1], dtype=normals.dtype, device=normals.device)
-    return eye + torch.einsum("...kd,...k,...ke->...de", normals, g, normals)
+    return rho / (1.0 - rho).clamp_min(torch.finfo(rho.dtype).eps)
 
 
 def dense_metric(normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
-    """M = c (I + N diag(g) Nᵀ): normals (..., K, D), rho (..., K), c (...) -> (..., D, D).
+    """M = c (I + N diag(g) Nᵀ), batch first: normals (..., K, D), rho (..., K), c (...) -> (..., D, D).
 
     For inspection and tests; the shaping never forms M. Blocked constraints
     (ρ = 1) get the finite stiffness 1/eps.
     """
-    return c[..., None, None] * _identity_plus_outer(normals, _stiffness(rho))
+    eye = torch.eye(normals.shape[-1], dtype=normals.dtype, device=normals.device)
+    outer = torch.einsum("...kd,...k,...ke->...de", normals, _stiffness(rho), normals)
+    return c[..., None, None] * (eye + outer)
+
+
+def _dot(a: Tensor, b: Tensor) -> Tensor:
+    """Inner product over the leading (D) axis: (D, ...) · (D, ...) -> (...)."""
+    return (a * b).sum(0)
+
+
+def _take_largest(rho: Tensor, normals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The constraint of largest ρ per sample: (ρ_s (B), n_s (D, B), ρ with that entry zeroed (K, B))."""
+    onehot = torch.zeros_like(rho).scatter_(0, rho.max(0, keepdim=True).indices, 1.0)  # (K, B); max: 8× argmax
+    return (rho * onehot).sum(0), (normals * onehot.unsqueeze(1)).sum(0), rho * (1.0 - onehot)
 
 
 def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
-    """ṽ = M⁻¹ v for M = c (I + N diag(ρ/(1−ρ)) Nᵀ).
+    """ṽ = M⁻¹ v for M = c (I + N diag(ρ/(1−ρ)) Nᵀ), batch last.
 
-    Shapes: v (..., D), normals (..., K, D) unit rows, rho (..., K) in [0, 1], c (...) > 0.
+    Shapes: v (D, B), normals (K, D, B) unit, rho (K, B) in [0, 1], c (B,) > 0 -> (D, B).
     Exact for blocked constraints (ρ = 1) when K <= D, and for K > D whenever at
-    most ``EXACT`` of them are blocked at one state; a blocked normal that depends on other blocked
-    normals is redundant and dropped (see :func:`psd_solve`).
+    most ``EXACT`` of them are blocked at one state; a blocked normal that
+    depends on other blocked normals is redundant and dropped.
     """
-    k, dim = normals.shape[-2:]
+    k, dim = normals.shape[:2]
     if k == 1:  # Sherman–Morrison: ṽ = (v − ρ n (n·v)) / c
-        n = normals[..., 0, :]
-        return (v - rho * n * (n * v).sum(-1, keepdim=True)) / c.unsqueeze(-1)
-    if k <= dim:  # every constraint takes the exact route, B = I
-        selected_rho = rho
-        m = rho.sqrt().unsqueeze(-1) * normals  # (..., K, D), rows √ρ_k n_kᵀ
-        b_inv_m, b_inv_v = m.mT, v
-    else:  # the most blocking constraints take the exact route, the rest enter B
-        selected_rho, index = rho.topk(min(EXACT, dim), dim=-1)
-        m = selected_rho.sqrt().unsqueeze(-1) * torch.take_along_dim(normals, index.unsqueeze(-1), dim=-2)
-        b = _identity_plus_outer(normals, _stiffness(rho.scatter(-1, index, 0.0)))  # (..., D, D)
-        sol = psd_solve(b, torch.cat([m.mT, v.unsqueeze(-1)], dim=-1))  # B⁻¹ [Mₛ | v]
-        b_inv_m, b_inv_v = sol[..., :-1], sol[..., -1]
-    capacitance = m @ b_inv_m + torch.diag_embed(1.0 - selected_rho)  # Λ + Mₛᵀ B⁻¹ Mₛ, (..., S, S)
-    z = psd_solve(capacitance, m @ b_inv_v.unsqueeze(-1))  # (..., S, 1)
-    return (b_inv_v - (b_inv_m @ z).squeeze(-1)) / c.unsqueeze(-1)
+        n = normals[0]
+        return (v - rho[0] * n * _dot(n, v)) / c
+    if k <= dim:  # every constraint on the exact route, B = I
+        selected_rho = list(rho.unbind(0))
+        m = list((rho.sqrt().unsqueeze(1) * normals).unbind(0))  # √ρ_k n_k, each (D, B)
+        b_inv_m, b_inv_v = m, v
+    else:  # the most blocking constraints on the exact route, the rest in B
+        selected_rho, selected_n = [], []
+        rest = rho
+        for _ in range(min(EXACT, dim)):
+            rho_s, n_s, rest = _take_largest(rest, normals)
+            selected_rho.append(rho_s)
+            selected_n.append(n_s)
+        m = [r.sqrt() * n for r, n in zip(selected_rho, selected_n)]
+        gn = _stiffness(rest).unsqueeze(1) * normals  # (K, D, B)
+        b = [[(gn[:, i] * normals[:, j]).sum(0) + (1.0 if i == j else 0.0) for j in range(i + 1)] for i in range(dim)]
+        rhs = [torch.stack([*(m_s[i] for m_s in m), v[i]]) for i in range(dim)]  # row i of [Mₛ | v], (S + 1, B)
+        sol = torch.stack(solve_psd_entries(b, rhs), dim=1)  # (S + 1, D, B): B⁻¹ [Mₛ | v]
+        b_inv_m, b_inv_v = list(sol[:-1].unbind(0)), sol[-1]
+    s = len(m)
+    capacitance = [[_dot(m[i], b_inv_m[j]) + ((1.0 - selected_rho[i]) if i == j else 0.0) for j in range(i + 1)] for i in range(s)]
+    z = solve_psd_entries(capacitance, [_dot(m_i, b_inv_v) for m_i in m])
+    u = b_inv_v
+    for z_i, b_inv_m_i in zip(z, b_inv_m):
+        u = u - z_i * b_inv_m_i
+    return u / c
