@@ -1,0 +1,76 @@
+"""Per-shape LASA figure: one panel per method with the shaped policy field, the correction mask and the rollouts."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+from torch import Tensor  # noqa: E402
+
+from casf.fields import FieldStack  # noqa: E402
+from casf.fields.spec import field_from_spec  # noqa: E402
+from casf.methods import make_handler  # noqa: E402
+from casf.plots.fields2d import draw_obstacles, draw_shaped_field  # noqa: E402
+from casf.policy import StreamingFlowPolicy  # noqa: E402
+
+
+def policy_field(policy: StreamingFlowPolicy, demos: list[Tensor], dt: float):
+    """x -> v_θ(x, t = 0 | h(x)) in physical units, h(x) = two copies of (x, ẋ_demo(x)), ẋ_demo from the nearest demo sample.
+
+    The policy's velocity depends on the history; the nearest demonstrated velocity makes
+    a static picture of what the policy does at each point when it arrives as the demos did.
+    """
+    points = torch.cat([d[:-1] for d in demos]).float()
+    velocities = torch.cat([(d[1:] - d[:-1]) / dt for d in demos]).float()
+
+    def nominal(x: Tensor) -> Tensor:
+        xf = x.float()
+        v_demo = velocities[torch.cdist(xf, points).argmin(-1)]
+        obs = torch.cat([xf, v_demo], -1).unsqueeze(1).expand(-1, policy.config.obs_horizon, -1)
+        with torch.no_grad():
+            return policy.velocity(xf, 0.0, policy.obs_normalizer.normalize(obs)).to(x)
+
+    return nominal
+
+
+def plot_lasa_shape(run, out: str | Path, params: dict[str, dict], resolution: int = 45) -> Path:
+    """Write the figure of one :class:`~casf.bench.lasa.ShapeRun` to ``out``."""
+    methods = [r["method"] for r in run.rows]
+    obstacles = [field_from_spec(s) for s in run.specs]
+    stack = FieldStack(obstacles)
+    everything = torch.cat([torch.as_tensor(p) for p in [run.truth, *run.paths.values()]])
+    lo, hi = everything.min(0).values - 0.25, everything.max(0).values + 0.25
+    extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
+    nominal = policy_field(run.policy, run.shape.demos, run.shape.dt)
+    cols = min(3, len(methods))
+    rows = -(-len(methods) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.3 * rows), squeeze=False, constrained_layout=True)
+    image = None
+    for ax, method in zip(axes.flat, methods):
+        handler = make_handler(method, obstacles, **params.get(method, {}))
+        image = draw_shaped_field(ax, handler, nominal, extent, resolution)
+        draw_obstacles(ax, stack, extent)
+        for demo in run.shape.demos:
+            ax.plot(demo[:, 0], demo[:, 1], color="0.75", linewidth=0.6, zorder=2)
+        ax.plot(run.truth[:, 0], run.truth[:, 1], color="k", linewidth=1.0, label="test demo", zorder=2)
+        ax.plot(run.paths["none"][:, 0], run.paths["none"][:, 1], "--", color="tab:orange", linewidth=1.4, label="unshaped SFP", zorder=4)
+        path = run.paths[method]
+        ax.plot(path[:, 0], path[:, 1], color="tab:cyan", linewidth=2.0, label=method, zorder=5)
+        ax.plot(*path[0], "o", color="tab:cyan", zorder=6)
+        row = next(r for r in run.rows if r["method"] == method)
+        ax.set(title=f"{method}: mFD {row['masked_frechet']:.3f}, MPD {row['mpd']:.3f}", xlim=extent[:2], ylim=extent[2:],
+               aspect="equal", xticks=[], yticks=[])
+    for ax in list(axes.flat)[len(methods):]:
+        ax.set_visible(False)
+    axes.flat[0].legend(loc="lower left", fontsize=7)
+    fig.colorbar(image, ax=axes, shrink=0.6, label="correction ‖ṽ − v‖ of the policy field at t = 0")
+    fig.suptitle(f"LASA {run.shape.name}: policy field shaped by each method, closed-loop rollouts")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out

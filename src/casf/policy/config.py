@@ -1,0 +1,80 @@
+"""Settings of a streaming flow policy, validated on construction."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+
+from casf.integrators import STEPPERS
+
+
+@dataclass
+class SFPConfig:
+    """Everything that defines a streaming flow policy and how it is trained.
+
+    Horizons follow Diffusion Policy: the network sees ``obs_horizon`` observations
+    (T_o), predicts a chunk of ``pred_horizon`` actions (T_p) over flow time
+    t ∈ [0, 1] (action i at t = i / (T_p − 1), action 0 = the current action),
+    and the controller executes ``action_horizon`` of them (T_a) before replanning.
+
+    Conditional stabilising flow around a chunk ξ: a(0) ~ N(ξ(0), σ0² I),
+    v_ξ(a, t) = ξ̇(t) − k (a − ξ(t)); ``gain`` is k, ``sigma0`` is σ0.
+    """
+
+    obs_dim: int
+    action_dim: int
+    obs_horizon: int = 2
+    pred_horizon: int = 16
+    action_horizon: int = 8
+    gain: float = 2.0
+    sigma0: float = 0.05
+    # network
+    hidden: int = 256
+    depth: int = 4
+    time_embed: int = 64
+    time_scale: float = 100.0
+    # training
+    lr: float = 1e-3
+    weight_decay: float = 1e-6
+    warmup_steps: int = 200
+    steps: int = 4000
+    batch_size: int = 256
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.999
+    seed: int = 0
+    # inference
+    steps_per_action: int = 2
+    integrator: str = "euler"
+
+    def __post_init__(self):
+        positive = ("obs_dim", "action_dim", "obs_horizon", "hidden", "depth", "time_embed", "steps", "batch_size", "steps_per_action")
+        for name in positive:
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"SFPConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
+        if self.pred_horizon < 2:
+            raise ValueError(f"SFPConfig.pred_horizon must be >= 2 (a chunk spans flow time [0, 1]), got {self.pred_horizon}")
+        if not 1 <= self.action_horizon <= self.pred_horizon - 1:
+            raise ValueError(
+                f"SFPConfig.action_horizon must be in [1, pred_horizon - 1 = {self.pred_horizon - 1}], got {self.action_horizon}"
+            )
+        for name in ("gain", "weight_decay", "warmup_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"SFPConfig.{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("sigma0", "lr", "time_scale", "ema_power"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"SFPConfig.{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.ema_max_decay < 1.0:
+            raise ValueError(f"SFPConfig.ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
+        if self.integrator not in STEPPERS:
+            raise ValueError(f"SFPConfig.integrator must be one of {sorted(STEPPERS)}, got {self.integrator!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SFPConfig:
+        """Build from a dict, naming unknown keys (a checkpoint from another version, a typo)."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown SFPConfig settings {unknown}; known: {sorted(known)}")
+        return cls(**data)

@@ -1,0 +1,43 @@
+"""Saving and loading streaming flow policies: safetensors weights + JSON (config, normalisers, notes)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from casf.checkpoint import load_checkpoint, load_state_into, save_checkpoint
+from casf.policy.config import SFPConfig
+from casf.policy.sfp import StreamingFlowPolicy
+
+KIND = "casf-streaming-flow-policy"
+NORMALIZERS = ("obs_normalizer", "action_normalizer")
+
+
+def save_policy(policy: StreamingFlowPolicy, path: str | Path, notes: dict | None = None) -> Path:
+    """Write ``path`` (.safetensors: network weights) and its .json (config, normaliser statistics, notes)."""
+    state = {k: v for k, v in policy.state_dict().items() if not k.startswith(NORMALIZERS)}
+    normalizers = {name: {"lo": getattr(policy, name).lo.tolist(), "hi": getattr(policy, name).hi.tolist()} for name in NORMALIZERS}
+    meta = {"config": policy.config.to_dict(), "encoder": "state", "normalizers": normalizers, "notes": notes or {}}
+    return save_checkpoint(path, state, meta, KIND)
+
+
+def load_policy(path: str | Path, map_location: str | torch.device = "cpu") -> StreamingFlowPolicy:
+    """The policy saved at ``path``; clear errors for a missing, corrupt or mismatched file."""
+    tensors, meta = load_checkpoint(path, KIND)
+    try:
+        config = SFPConfig.from_dict(meta["config"])
+        normalizers = meta["normalizers"]
+    except (KeyError, TypeError, ValueError) as err:
+        raise ValueError(f"{path}: bad policy metadata: {err}") from err
+    policy = StreamingFlowPolicy(config)
+    for name in NORMALIZERS:
+        norm = getattr(policy, name)
+        for bound in ("lo", "hi"):
+            values = torch.as_tensor(normalizers[name][bound], dtype=norm.lo.dtype)
+            if values.shape != norm.lo.shape or not torch.isfinite(values).all():
+                raise ValueError(f"{path}: normaliser {name}.{bound} must be {norm.lo.shape[0]} finite numbers")
+            getattr(norm, bound).copy_(values)
+            tensors[f"{name}.{bound}"] = getattr(norm, bound)
+    load_state_into(policy, tensors, path)
+    return policy.to(map_location).eval()
