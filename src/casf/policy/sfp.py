@@ -45,8 +45,10 @@ class StreamingFlowPolicy(nn.Module):
         c = config
         self.obs_normalizer = MinMaxNormalizer(c.obs_dim)
         self.action_normalizer = MinMaxNormalizer(c.action_dim)
-        encoder = encoder if encoder is not None else StateEncoder(c.obs_dim, c.obs_horizon, c.hidden)
-        self.net = VelocityNet(c.action_dim, c.hidden, c.depth, c.time_embed, c.time_scale, encoder)
+        with torch.random.fork_rng(devices=[]):  # weights are a function of config.seed alone
+            torch.manual_seed(c.seed)
+            encoder = encoder if encoder is not None else StateEncoder(c.obs_dim, c.obs_horizon, c.hidden)
+            self.net = VelocityNet(c.action_dim, c.hidden, c.depth, c.time_embed, c.time_scale, encoder)
         self._history: list[Tensor] = []
         self._plan: Iterator[Tensor] | None = None
 

@@ -90,13 +90,15 @@ def train_policy(
     resume: bool = False,
     progress: bool = True,
     save_every: int = 0,
+    stop_after: int | None = None,
     notes: dict | None = None,
 ) -> TrainResult:
     """Train ``policy`` (normalisers already fitted) on windows data["obs"] (N, T_o, O), data["action"] (N, T_p, D).
 
     With ``out``, writes ``out/policy.safetensors`` (+ .json; EMA weights) and
     ``out/train_state.safetensors`` (+ .json) at the end and every ``save_every`` steps;
-    ``resume=True`` continues from ``out/train_state`` when it exists.
+    ``resume=True`` continues from ``out/train_state`` when it exists. ``stop_after``
+    ends this call after that many steps (a time-limited job), checkpointing first.
     """
     cfg = policy.config
     rank, world = _distributed()
@@ -123,7 +125,8 @@ def train_policy(
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress or rank != 0, desc="train SFP", unit="step")
     began = time.perf_counter()
     step = start
-    while step < cfg.steps:
+    end = cfg.steps if stop_after is None else min(cfg.steps, start + stop_after)
+    while step < end:
         epoch, batch_index = divmod(step, batches_per_epoch)
         order = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.seed * 100_003 + epoch))[rank::world]
         index = order[batch_index * per_rank : (batch_index + 1) * per_rank].to(device)
@@ -142,7 +145,7 @@ def train_policy(
         bar.update(1)
         if step % 25 == 0 or step == cfg.steps:
             bar.set_postfix(loss=f"{sum(losses[-25:]) / len(losses[-25:]):.4f}")
-        if out is not None and rank == 0 and (step == cfg.steps or (save_every and step % save_every == 0)):
+        if out is not None and rank == 0 and (step == end or (save_every and step % save_every == 0)):
             _save(out, policy, ema, opt, step, losses, notes)
     bar.close()
     return TrainResult(ema.eval(), losses, step, time.perf_counter() - began)

@@ -1,0 +1,237 @@
+"""Streaming flow policy: flows against closed forms, training, streaming inference, checkpoints, DDP."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from casf import CASF, Sphere
+from casf.data import make_windows
+from casf.integrators import integrate
+from casf.policy import SFPConfig, StreamingFlowPolicy, first_order_hold, load_policy, save_policy, stabilising_flow_sample, train_policy
+
+F64 = torch.float64
+
+
+def line_demos(n: int = 2, length: int = 30):
+    """Demonstrations along straight lines y = c, x from 0 to 1 at constant speed; obs = position."""
+    x = torch.linspace(0, 1, length)
+    demos = [torch.stack([x, torch.full_like(x, 0.2 * i)], -1) for i in range(n)]
+    return demos, demos
+
+
+def tiny_config(**overrides) -> SFPConfig:
+    base = dict(obs_dim=2, action_dim=2, obs_horizon=2, pred_horizon=6, action_horizon=3, hidden=64, depth=2, time_embed=16,
+                steps=150, batch_size=64, lr=3e-3, warmup_steps=10, seed=0)
+    return SFPConfig(**{**base, **overrides})
+
+
+def trained(config: SFPConfig, out=None, resume=False, stop_after=None):
+    obs, actions = line_demos()
+    policy = StreamingFlowPolicy(config)
+    policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
+    data = make_windows(obs, actions, config.obs_horizon, config.pred_horizon)
+    return policy, train_policy(policy, data, out, resume=resume, progress=False, stop_after=stop_after)
+
+
+def test_first_order_hold_interpolates_and_differentiates():
+    chunk = torch.tensor([[[0.0, 0.0], [1.0, 2.0], [1.0, 4.0]]], dtype=F64)  # segments at t = 0, 0.5, 1
+    xi, xi_dot = first_order_hold(chunk.expand(3, -1, -1), torch.tensor([0.0, 0.25, 0.75], dtype=F64))
+    assert torch.allclose(xi, torch.tensor([[0.0, 0.0], [0.5, 1.0], [1.0, 3.0]], dtype=F64))
+    assert torch.allclose(xi_dot, torch.tensor([[2.0, 4.0], [2.0, 4.0], [0.0, 4.0]], dtype=F64))
+    xi1, _ = first_order_hold(chunk, torch.tensor([1.0], dtype=F64))
+    assert torch.allclose(xi1, chunk[:, -1])
+
+
+def test_stabilising_flow_target_is_the_conditional_field_and_its_solution_contracts():
+    g = torch.Generator().manual_seed(0)
+    chunk = torch.randn(64, 5, 3, generator=g, dtype=F64)
+    t = torch.rand(64, generator=g, dtype=F64)
+    noise = torch.randn(64, 3, generator=g, dtype=F64)
+    a, u = stabilising_flow_sample(chunk, t, noise, gain=2.0, sigma0=0.3)
+    xi, xi_dot = first_order_hold(chunk, t)
+    assert torch.allclose(u, xi_dot - 2.0 * (a - xi))  # u = v_ξ(a, t)
+    assert torch.allclose(a - xi, 0.3 * torch.exp(-2.0 * t)[:, None] * noise)  # a(t) − ξ(t) = (a0 − ξ0) e^{−kt}
+
+
+def test_constant_field_integrates_exactly_with_every_method():
+    a0 = torch.tensor([[1.0, -2.0]], dtype=F64)
+    for method in ("euler", "rk2", "rk4"):
+        states = list(integrate(lambda a, t: torch.tensor([[0.5, 3.0]], dtype=F64), a0, 0.0, 2.0, 7, method))
+        assert len(states) == 7 and torch.allclose(states[-1], a0 + 2.0 * torch.tensor([[0.5, 3.0]], dtype=F64))
+    rk4 = list(integrate(lambda a, t: -a, a0, 0.0, 1.0, 20, "rk4"))[-1]
+    assert torch.allclose(rk4, a0 * torch.exp(torch.tensor(-1.0, dtype=F64)), atol=1e-7)
+
+
+def test_loss_decreases_on_a_two_demo_toy():
+    _, result = trained(tiny_config(steps=200))
+    first, last = sum(result.losses[:20]) / 20, sum(result.losses[-20:]) / 20
+    assert last < 0.3 * first, (first, last)
+
+
+def test_gain_pulls_perturbed_states_back_to_the_demonstration():
+    """Trained on lines y = 0 and y = 0.2, started 0.01 off a line: k = 4 closes the gap as e^{−kt}, k = 0 keeps it.
+
+    The offset is 1/3 of σ0 in normalised units (inside the training tube): e^{−4} · 0.01 = 1.8e−4 at t = 1.
+    """
+    gaps = {}
+    for gain in (0.0, 4.0):
+        policy = trained(tiny_config(steps=400, gain=gain, sigma0=0.3, pred_horizon=11, action_horizon=10))[1].policy
+        obs = torch.tensor([[[0.30, 0.0], [0.33, 0.0]]])  # on y = 0, moving along it
+        start = torch.tensor([[0.33, 0.01]])  # pushed 0.01 off the demonstration
+        end = policy.predict(obs, start)[:, -1]
+        gaps[gain] = abs(float(end[0, 1]))
+    assert gaps[4.0] < 0.1 * 0.01 and gaps[0.0] > 0.8 * 0.01, gaps
+
+
+def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
+    policy = trained(tiny_config())[1].policy
+    obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]]), torch.tensor([[0.13, 0.0]])
+    batch = policy.predict(obs, start)
+    streamed = list(policy.stream(obs, start))
+    assert batch.shape == (1, 3, 2) and torch.equal(torch.stack(streamed, 1), batch)
+    policy.reset()
+    first = policy.act(obs[:, 0], start)  # history = two copies of obs[:, 0]
+    assert torch.equal(first, policy.predict(obs[:, [0, 0]], start)[:, 0])
+
+
+def test_shaping_hook_is_called_on_every_integration_step():
+    policy = trained(tiny_config(steps=20))[1].policy
+
+    class Counting(CASF):
+        calls = 0
+
+        def _shape(self, x, v):
+            Counting.calls += 1
+            return super()._shape(x, v)
+
+    handler = Counting(Sphere([0.5, 0.0], 0.1))
+    obs, start = torch.zeros(4, 2, 2), torch.zeros(4, 2)
+    for method, evaluations in (("euler", 1), ("rk4", 4)):
+        Counting.calls = 0
+        policy.config.integrator, policy.config.steps_per_action = method, 3
+        list(policy.stream(obs, start, handler))
+        assert Counting.calls == 3 * 3 * evaluations
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    policy = trained(tiny_config(steps=30))[1].policy
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    loaded = load_policy(path)
+    obs, start = torch.rand(5, 2, 2), torch.rand(5, 2)
+    assert torch.equal(policy.predict(obs, start), loaded.predict(obs, start))
+    assert json.loads((tmp_path / "p.json").read_text())["normalizers"]["action_normalizer"]["lo"] == policy.action_normalizer.lo.tolist()
+
+
+def test_corrupt_checkpoints_give_clear_errors(tmp_path):
+    policy = trained(tiny_config(steps=5))[1].policy
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    with pytest.raises(ValueError, match="does not exist"):
+        load_policy(tmp_path / "missing.safetensors")
+    path.with_suffix(".json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_policy(path)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "format": "something-else"}))
+    with pytest.raises(ValueError, match="is not a 'casf-streaming-flow-policy' checkpoint"):
+        load_policy(path)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "config": {**meta["config"], "hidden": 32}}))
+    with pytest.raises(ValueError, match="has shape"):
+        load_policy(path)
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_policy(path)
+
+
+def test_nan_weights_are_refused(tmp_path):
+    policy = trained(tiny_config(steps=5))[1].policy
+    with torch.no_grad():
+        policy.net.inp.weight[0, 0] = float("nan")
+    path = save_policy(policy, tmp_path / "p.safetensors")
+    with pytest.raises(ValueError, match="'net.inp.weight' has non-finite entries"):
+        load_policy(path)
+
+
+def test_resume_continues_exactly_where_it_stopped(tmp_path):
+    straight = trained(tiny_config(steps=40))[1]
+    trained(tiny_config(steps=40), tmp_path, stop_after=20)  # interrupted half way
+    resumed = trained(tiny_config(steps=40), tmp_path, resume=True)[1]
+    assert resumed.losses == pytest.approx(straight.losses, rel=1e-5)
+    for a, b in zip(straight.policy.state_dict().values(), resumed.policy.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(pred_horizon=1), "pred_horizon must be >= 2"),
+    (dict(action_horizon=8, pred_horizon=8), "action_horizon must be in"),
+    (dict(sigma0=0.0), "sigma0 must be > 0"),
+    (dict(integrator="dopri5"), "integrator must be one of"),
+    (dict(hidden=0), "hidden must be a positive integer"),
+])
+def test_config_validation(bad, message):
+    with pytest.raises(ValueError, match=message):
+        tiny_config(**bad)
+
+
+def test_bad_batches_and_inputs():
+    policy = StreamingFlowPolicy(tiny_config())
+    with pytest.raises(ValueError, match=r"batch\['action'\] must have shape \(B, 6, 2\)"):
+        policy.loss({"obs": torch.zeros(3, 2, 2), "action": torch.zeros(3, 5, 2)})
+    with pytest.raises(ValueError, match="non-finite"):
+        policy.loss({"obs": torch.full((3, 2, 2), float("nan")), "action": torch.zeros(3, 6, 2)})
+    with pytest.raises(ValueError, match=r"start must have shape \(3, 2\)"):
+        policy.stream(torch.zeros(3, 2, 2), torch.zeros(2, 2))
+
+
+DDP_SCRIPT = """
+import torch
+from casf.data import make_windows
+from casf.policy import SFPConfig, StreamingFlowPolicy, train_policy
+import torch.distributed as dist
+x = torch.linspace(0, 1, 20)
+demos = [torch.stack([x, torch.full_like(x, 0.2 * i)], -1) for i in range(2)]
+config = SFPConfig(obs_dim=2, action_dim=2, pred_horizon=6, action_horizon=3, hidden=32, depth=1, time_embed=16, steps=5, batch_size=16)
+policy = StreamingFlowPolicy(config)
+policy.fit_normalizers(torch.cat(demos), torch.cat(demos))
+data = make_windows(demos, demos, 2, 6)  # 40 windows: one epoch = 40 / (2 ranks x 8) = 2 steps; 5 steps cross epochs
+result = train_policy(policy, data, progress=False)
+weights = torch.cat([p.detach().flatten() for p in policy.parameters()])
+gathered = [torch.zeros_like(weights) for _ in range(dist.get_world_size())]
+dist.all_gather(gathered, weights)
+assert torch.equal(gathered[0], gathered[1]), "ranks diverged"
+print("rank", dist.get_rank(), "ok", result.steps)
+dist.destroy_process_group()
+"""
+
+
+def test_ddp_two_cpu_processes_on_gloo(tmp_path):
+    script = tmp_path / "ddp.py"
+    script.write_text(DDP_SCRIPT)
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517", str(script)]
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "rank 0 ok 5" in done.stdout and "rank 1 ok 5" in done.stdout
+
+
+def test_bench_lasa_quick_end_to_end(tmp_path):
+    out = tmp_path / "lasa.json"
+    cmd = [sys.executable, "-m", "casf.cli", "bench", "lasa", "--quick", "--cache", str(tmp_path / "cache"), "--json", str(out),
+           "--trajectories", str(tmp_path / "t.npz"), "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "MPLBACKEND": "Agg"})
+    assert done.returncode == 0, done.stderr[-3000:]
+    report = json.loads(out.read_text())
+    assert {r["method"] for r in report["rows"]} == {"none", "projection", "cbf", "casf", "casf-barrier", "casf-directional"}
+    assert report["seed"] == 0 and "torch" in report["environment"] and report["command"].startswith("cli.py bench lasa")
+    barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
+    assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
+    assert "masked F.D. vs unshaped SFP" in done.stdout
+    import numpy as np
+
+    saved = np.load(tmp_path / "t.npz")
+    assert {"Sshape/ground_truth", "Sshape/none", "Sshape/casf-barrier"} <= set(saved.files)
