@@ -52,6 +52,8 @@ def _lasa_setup(args):
         overrides["steps"] = args.train_steps
     if args.gain is not None:
         overrides["gain"] = args.gain
+    if args.sigma0 is not None:
+        overrides["sigma0"] = args.sigma0
     return LasaProtocol(), lasa_config(**overrides), Path(args.cache)
 
 
@@ -84,6 +86,70 @@ def cmd_bench_lasa(args) -> None:
     _write_lasa_outputs(args, runs, protocol, config)
 
 
+def cmd_bench_lasa_sweep(args) -> None:
+    from dataclasses import asdict
+
+    from casf.bench.lasa_sweep import SAFE_METHODS, sweep
+    from casf.bench.report import write_report
+    from casf.data.lasa import PAPER_SHAPES
+    from casf.methods import parse_methods
+
+    protocol, config, cache = _lasa_setup(args)
+    shapes = args.shapes.split(",") if args.shapes else list(PAPER_SHAPES)
+    methods = parse_methods(args.methods or "cbf,casf,casf-barrier,casf-directional")
+    rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
+    for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
+        print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {'' if row['feasible'] else 'unsafe'} {row['params']}")
+    print("chosen (lowest mean masked F.D." + f"; zero penetration required for {', '.join(SAFE_METHODS)}):")
+    for method, params in chosen.items():
+        print(f"  {method}: {params}")
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, seed=args.seed, task='lasa-sweep', shapes=shapes, chosen=chosen, protocol=asdict(protocol), policy=config.to_dict())}")
+
+
+def _sdf_config(args):
+    from casf.fields.sdf_fit import SDFFitConfig
+
+    return SDFFitConfig(hidden=args.hidden, depth=args.depth, fourier=args.fourier, steps=args.steps, unsigned=args.unsigned,
+                        lambda_eik=args.lambda_eik, seed=args.seed)
+
+
+def cmd_fit_sdf(args) -> None:
+    import json
+
+    from casf.bench.sdf import fit_source
+    from casf.plots.sdf_figure import plot_sdf
+
+    field, metrics, mesh, exact, data = fit_source(args.source, _sdf_config(args), args.samples, not args.no_progress)
+    print(f"wrote {field.save(args.out, notes=metrics)}")
+    print(json.dumps(metrics, indent=2))
+    if args.json:
+        Path(args.json).write_text(json.dumps(metrics, indent=2))
+    if args.plot:
+        print(f"wrote {plot_sdf(field, args.plot, data.lo.numpy(), data.hi.numpy(), mesh, exact, title=args.source)}")
+
+
+def cmd_bench_sdf(args) -> None:
+    from casf.bench.report import write_report
+    from casf.bench.sdf import fit_source, shaping_comparison
+    from casf.plots.sdf_figure import plot_sdf
+
+    rows = []
+    for scene in args.scenes.split(","):
+        field, metrics, mesh, exact, data = fit_source(f"scene:{scene}", _sdf_config(args), args.samples, not args.no_progress)
+        if scene == "u-shape":
+            metrics.update(shaping_comparison(exact, field, margin=metrics["p95_abs_error"] * metrics["diagonal"]))
+        rows.append(metrics)
+        print(f"{scene:>8}: mean |φ−s| {100 * metrics['mean_abs_error']:.3f}% diag, p95 {100 * metrics['p95_abs_error']:.3f}%, "
+              f"eikonal {metrics['eikonal_error']:.4f}, normals {metrics['normal_angle_deg']:.2f}°, sign {metrics['sign_accuracy']:.4f}, "
+              f"fit {metrics['fit_seconds']:.1f} s (labels {metrics['label_seconds']:.1f} s), 1e5 pts+grad {metrics['eval_ms_1e5']:.1f} ms"
+              + (f", MPD exact {metrics['mpd_exact']:.2e} learned {metrics['mpd_learned']:.2e}" if scene == "u-shape" else ""))
+        if args.plots:
+            print(f"wrote {plot_sdf(field, Path(args.plots) / f'sdf_{scene}.png', data.lo.numpy(), data.hi.numpy(), mesh, exact, title=scene)}")
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, seed=args.seed, task='neural-sdf', config=vars(_sdf_config(args)))}")
+
+
 def cmd_demo(args) -> None:
     from casf.bench.lasa import run_lasa
     from casf.methods import METHODS
@@ -103,8 +169,21 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true", help="a small policy trained for 300 steps (smoke test)")
     parser.add_argument("--train-steps", type=int, default=0, help="override the training steps")
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
+    parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def add_sdf_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--samples", type=int, default=30_000, help="labelled training points")
+    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--hidden", type=int, default=64)
+    parser.add_argument("--depth", type=int, default=3)
+    parser.add_argument("--fourier", type=int, default=0, help="Fourier feature frequencies (0: none)")
+    parser.add_argument("--lambda-eik", type=float, default=0.02, help="weight of the Eikonal term")
+    parser.add_argument("--unsigned", action="store_true", help="regress |s| (the paper's variant)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -142,6 +221,28 @@ def build_parser() -> argparse.ArgumentParser:
     lasa.add_argument("--leave-one-out", action="store_true", help="7 folds per shape, each demo held out once")
     add_lasa_arguments(lasa)
     lasa.set_defaults(func=cmd_bench_lasa)
+
+    lasa_sweep = bench.add_parser("lasa-sweep", help="choose method hyper-parameters on the training demos (one rule for all shapes)")
+    lasa_sweep.add_argument("--shapes", help="comma-separated LASA shapes (default: the paper's 9)")
+    lasa_sweep.add_argument("--methods", help="comma-separated methods (default: cbf,casf,casf-barrier,casf-directional)")
+    lasa_sweep.add_argument("--json", help="write every candidate's score here")
+    add_lasa_arguments(lasa_sweep)
+    lasa_sweep.set_defaults(func=cmd_bench_lasa_sweep)
+
+    fit = sub.add_parser("fit-sdf", help="fit a neural SDF to a mesh, a point cloud (.npz: points, normals) or scene:<name>")
+    fit.add_argument("source", help="mesh file (stl/obj/ply/off), point cloud .npz, or scene:sphere|vase|box|torus|link|u-shape")
+    fit.add_argument("--out", required=True, help="the field's .safetensors (a .json is written beside it)")
+    fit.add_argument("--json", help="write the accuracy metrics here")
+    fit.add_argument("--plot", help="write SDF slices (and the zero level set beside the mesh) here")
+    add_sdf_arguments(fit)
+    fit.set_defaults(func=cmd_fit_sdf)
+
+    sdf = bench.add_parser("sdf", help="fit every scene, report accuracy and speed, shape with the learned U obstacle")
+    sdf.add_argument("--scenes", default="sphere,box,torus,vase,link,u-shape")
+    sdf.add_argument("--json")
+    sdf.add_argument("--plots", help="folder for one figure per scene")
+    add_sdf_arguments(sdf)
+    sdf.set_defaults(func=cmd_bench_sdf)
 
     demo = sub.add_parser("demo", help="the main job on built-in data: SFP on LASA Sshape, every method, table + figures")
     demo.add_argument("--out", default="casf-demo")

@@ -10,6 +10,7 @@ goal. The robot is a point that reaches each commanded position.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 from collections.abc import Callable, Sequence
@@ -123,12 +124,24 @@ def rollout(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, star
     policy.reset()
     pos, prev = starts.float(), starts.float()
     path = [pos]
-    for _ in range(steps):
-        action = policy.act(torch.cat([pos, (pos - prev) / dt], dim=-1), pos, handler)
-        done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
-        prev, pos = pos, done * pos + (1.0 - done) * action
-        path.append(pos)
+    with single_thread():
+        for _ in range(steps):
+            action = policy.act(torch.cat([pos, (pos - prev) / dt], dim=-1), pos, handler)
+            done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
+            prev, pos = pos, done * pos + (1.0 - done) * action
+            path.append(pos)
     return torch.stack(path)
+
+
+@contextlib.contextmanager
+def single_thread():
+    """One torch thread while the batch is a handful of rollouts: faster than two, and no oversubscription."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def trajectory_metrics(path: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray],

@@ -1,0 +1,101 @@
+"""Neural SDFs: accuracy against analytic teachers, signs, files, gradients, bad input, and shaping with them."""
+
+import numpy as np
+import pytest
+import torch
+
+from casf import CASF, Box, Sphere
+from casf.bench.sdf import shaping_comparison
+from casf.bench.sdf_scenes import u_shape
+from casf.fields.neural import NeuralSDF
+from casf.fields.sdf_fit import SDFFitConfig, fit_sdf, samples_from_field, samples_from_mesh, samples_from_points
+
+SMALL = SDFFitConfig(hidden=64, depth=3, steps=1200, batch_size=2048, eval_every=100, patience=4)
+
+
+def fitted(field, lo, hi, config=SMALL, n=12_000):
+    train = samples_from_field(field, lo, hi, n, seed=0)
+    held_out = samples_from_field(field, lo, hi, n // 4, seed=1)
+    return fit_sdf(train, config, held_out, progress=False)
+
+
+@pytest.fixture(scope="module")
+def sphere_fit():
+    return fitted(Sphere([0.1, -0.1, 0.0], 0.4), [-0.6] * 3, [0.6] * 3)
+
+
+@pytest.mark.parametrize("which", ["sphere", "box"])
+def test_analytic_teachers_meet_the_accuracy_bounds(which, sphere_fit):
+    if which == "sphere":
+        _, metrics = sphere_fit
+    else:
+        _, metrics = fitted(Box([0.0, 0.0, 0.0], [0.4, 0.3, 0.2]), [-0.5] * 3, [0.5] * 3)
+    assert metrics["mean_abs_error"] <= 0.01 and metrics["p95_abs_error"] <= 0.03, metrics
+    assert metrics["eikonal_error"] <= 0.05 and metrics["normal_angle_deg"] <= 5.0, metrics
+    assert metrics["sign_accuracy"] >= 0.99, metrics
+
+
+def test_signs_inside_and_outside(sphere_fit):
+    field, _ = sphere_fit
+    inside = torch.tensor([[0.1, -0.1, 0.0], [0.3, -0.1, 0.1]])
+    outside = torch.tensor([[0.6, 0.5, 0.5], [-0.5, -0.1, 0.0]])
+    assert (field(inside) < 0).all() and (field(outside) > 0).all()
+
+
+def test_save_load_round_trip_and_float64(tmp_path, sphere_fit):
+    field, _ = sphere_fit
+    path = field.save(tmp_path / "f.safetensors")
+    loaded = NeuralSDF.load(path)
+    x = torch.rand(100, 3) - 0.5
+    assert torch.equal(field(x), loaded(x))
+    d64 = loaded(x.double())
+    assert d64.dtype == torch.float64 and torch.allclose(d64.float(), field(x), atol=1e-6)
+    path.with_suffix(".json").write_text('{"format": "casf-neural-sdf", "version": 1, "hparams": {"dim": 3, "hidden": 16}}')
+    with pytest.raises(ValueError, match="has shape|missing"):
+        NeuralSDF.load(path)
+
+
+def test_gradient_matches_finite_differences(sphere_fit):
+    field, _ = sphere_fit
+    f, _ = sphere_fit
+    x = torch.rand(20, 3, dtype=torch.float64) - 0.5
+    f64 = f.double()
+    _, grad = f64.distance_and_gradient(x)
+    eps = 1e-6
+    fd = torch.stack([(f64(x + eps * e) - f64(x - eps * e)) / (2 * eps) for e in torch.eye(3, dtype=torch.float64)], -1)
+    assert torch.allclose(grad, fd, atol=1e-5)
+    f.float()
+
+
+def test_point_cloud_labels_follow_the_normals():
+    g = torch.Generator().manual_seed(0)
+    directions = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g), dim=-1)
+    samples = samples_from_points(0.5 * directions, directions, n=4000)
+    exact = Sphere([0.0, 0.0, 0.0], 0.5)(samples.points.double()).float()
+    near = samples.distances.abs() < 0.05
+    assert (torch.sign(samples.distances[near]) == torch.sign(exact[near])).float().mean() > 0.97
+    assert (samples.distances[near] - exact[near]).abs().mean() < 0.01
+
+
+def test_bad_inputs():
+    import trimesh
+
+    with pytest.raises(ValueError, match="non-empty"):
+        samples_from_points(np.zeros((0, 3)), np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        samples_from_points(np.array([[0.0, np.nan, 0.0], [1.0, 0.0, 0.0]]), np.ones((2, 3)))
+    box = trimesh.creation.box()
+    open_box = trimesh.Trimesh(box.vertices, box.faces[:-2])
+    with pytest.raises(ValueError, match="not watertight"):
+        samples_from_mesh(open_box, n=100)
+    assert samples_from_mesh(open_box, n=200, unsigned=True).distances.min() >= 0
+    with pytest.raises(ValueError, match="does not exist"):
+        NeuralSDF.load("/nonexistent/field.safetensors")
+
+
+def test_learned_non_convex_obstacle_shapes_as_safely_as_the_exact_one():
+    exact = u_shape()
+    field, metrics = fitted(exact, [-0.6, -0.6], [0.6, 0.6], SDFFitConfig(hidden=64, depth=3, steps=1500, batch_size=2048))
+    result = shaping_comparison(exact, field, margin=metrics["p95_abs_error"] * metrics["diagonal"], starts=64)
+    assert result["mpd_exact"] == 0.0 and result["mpd_learned"] == 0.0, result
+    assert isinstance(CASF(field, schedule="barrier")(torch.zeros(3, 2), torch.ones(3, 2)), torch.Tensor)
