@@ -191,3 +191,32 @@ def test_bad_points_raise_clear_errors():
         s(torch.tensor([[0.0, 0.0], [1.0, 1.0], [0.0, float("nan")]]))
     with pytest.raises(ValueError, match="floating-point"):
         s(torch.zeros(4, 2, dtype=torch.int64))
+
+
+def test_polygon_u_shape_values_signs_and_gradients():
+    from casf.fields.polygon import Polygon
+
+    u = Polygon([[0, 0], [3, 0], [3, 3], [2, 3], [2, 1], [1, 1], [1, 3], [0, 3]])
+    x = torch.tensor([[1.5, 2.0], [0.5, 0.5], [-1.0, -1.0], [1.5, 0.5], [4.0, 1.5]], dtype=F64)
+    d, g = u.distance_and_gradient(x)
+    assert torch.allclose(d, torch.tensor([0.5, -0.5, math.sqrt(2), -0.5, 1.0], dtype=F64))  # the notch is outside
+    assert torch.allclose(g[2], torch.tensor([-1.0, -1.0], dtype=F64) / math.sqrt(2))
+    pts = torch.rand(2000, 2, generator=torch.Generator().manual_seed(0), dtype=F64) * 4 - 0.5
+    d, g = u.distance_and_gradient(pts)
+    _, g_ag = autograd_distance_and_gradient(u._distance, pts)
+    assert torch.allclose(g, g_ag, atol=1e-9) and torch.allclose(g.norm(dim=-1), torch.ones(2000, dtype=F64))
+    with pytest.raises(ValueError, match="V >= 3"):
+        Polygon([[0, 0], [1, 1]])
+
+
+def test_field_specs_build_fields_and_name_mistakes():
+    from casf.fields.spec import field_from_spec
+
+    assert isinstance(field_from_spec({"type": "sphere", "center": [0, 0], "radius": 0.3}), Sphere)
+    assert isinstance(field_from_spec({"type": "inside_box", "lower": [0, 0], "upper": [1, 1]}), InsideBox)
+    with pytest.raises(ValueError, match=r"Sshape\[0\]: unknown field type 'blob'"):
+        field_from_spec({"type": "blob"}, "Sshape[0]")
+    with pytest.raises(ValueError, match=r"missing \['radius'\]"):
+        field_from_spec({"type": "sphere", "center": [0, 0]})
+    with pytest.raises(ValueError, match="radius must be non-negative"):
+        field_from_spec({"type": "sphere", "center": [0, 0], "radius": -1})

@@ -220,3 +220,20 @@ def test_bad_input_errors():
         CASF([Sphere([0.0, 0.0], 0.5), Box([1.0, 1.0], [0.1, 0.1])], kappa=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs the velocity"):
         CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))
+
+
+def test_max_euler_step_is_safe_and_tight():
+    """One Euler step of 0.99 Δt* never crosses the sphere; steps of 3 Δt* cross for fast head-on approaches."""
+    g = torch.Generator().manual_seed(3)
+    sphere = Sphere([0.0, 0.0], 0.5)
+    shaper = CASF(sphere, schedule="barrier", alpha=0.05, kappa=20.0, beta=-0.5)
+    x = torch.nn.functional.normalize(torch.randn(4000, 2, generator=g, dtype=F64), dim=-1) * (0.5 + 0.3 * torch.rand(4000, 1, generator=g, dtype=F64))
+    v = -x * (1 + 20 * torch.rand(4000, 1, generator=g, dtype=F64)) + 0.3 * torch.randn(4000, 2, generator=g, dtype=F64)
+    dt = shaper.max_euler_step(x, v)
+    assert (dt > 0).all()
+    finite = torch.isfinite(dt)
+    safe = x[finite] + 0.99 * dt[finite, None] * shaper(x[finite], v[finite])
+    assert (sphere(safe) > 0).all()
+    rash = x[finite] + 3.0 * dt[finite, None] * shaper(x[finite], v[finite])
+    assert (sphere(rash) < 0).any()
+    assert torch.isinf(CASF(sphere).max_euler_step(x, v)).all()

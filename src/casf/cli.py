@@ -89,7 +89,7 @@ def cmd_bench_lasa(args) -> None:
 def cmd_bench_lasa_sweep(args) -> None:
     from dataclasses import asdict
 
-    from casf.bench.lasa_sweep import SAFE_METHODS, sweep
+    from casf.bench.lasa_sweep import sweep
     from casf.bench.report import write_report
     from casf.data.lasa import PAPER_SHAPES
     from casf.methods import parse_methods
@@ -99,8 +99,8 @@ def cmd_bench_lasa_sweep(args) -> None:
     methods = parse_methods(args.methods or "cbf,casf,casf-barrier,casf-directional")
     rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
     for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
-        print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {'' if row['feasible'] else 'unsafe'} {row['params']}")
-    print("chosen (lowest mean masked F.D." + f"; zero penetration required for {', '.join(SAFE_METHODS)}):")
+        print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {'' if row['feasible'] else 'penetrates'} {row['params']}")
+    print("chosen (zero penetration on every training rollout, then the lowest mean masked F.D.):")
     for method, params in chosen.items():
         print(f"  {method}: {params}")
     if args.json:

@@ -46,14 +46,15 @@ class LasaProtocol:
     clear_margin: float = 0.02  # δ of the masked Fréchet distance
 
 
-# One rule for all shapes (see `casf bench lasa-sweep` and the README for how it was chosen).
+# One rule for all shapes, chosen by `casf bench lasa-sweep` on the training demonstrations (0–5) of the
+# 9 paper shapes: zero penetration on every training rollout, then the lowest mean masked Fréchet distance.
 METHOD_PARAMS: dict[str, dict] = {
     "none": {},
     "projection": {"margin": 0.0},
     "cbf": {"gamma": 5.0},
-    "casf": {"kappa": 20.0, "alpha": 20.0, "beta": 0.0},
-    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": -0.5},
-    "casf-directional": {"kappa": 20.0, "alpha": 0.1, "beta": -0.5},
+    "casf": {"kappa": 50.0, "alpha": 20.0, "beta": 0.0},
+    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": 0.0},
+    "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": 0.0},
 }
 
 

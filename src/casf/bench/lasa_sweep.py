@@ -2,10 +2,9 @@
 
 Rule: for every candidate setting, roll out from the starts of the *training*
 demonstrations (0–5) of every shape with the shape's default obstacle; keep the
-settings with zero penetration on every rollout (for the methods that promise
-safety: cbf, casf-barrier, casf-directional); among those, take the lowest mean
-masked Fréchet distance to the unshaped rollouts. The test demonstration is
-never looked at.
+settings with zero penetration on every rollout (all of a method's settings if
+none has); among those, take the lowest mean masked Fréchet distance to the
+unshaped rollouts. The test demonstration is never looked at.
 """
 
 from __future__ import annotations
@@ -24,9 +23,6 @@ from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
 from casf.methods import make_handler
 from casf.policy import SFPConfig
-
-SAFE_METHODS = ("cbf", "casf-barrier", "casf-directional")
-
 
 def candidates() -> dict[str, list[dict]]:
     """The grid per method."""
@@ -67,14 +63,12 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         log(f"sweep: {name} done")
     rows, chosen = [], {}
     for method in methods:
-        best = None
+        settings = []
         for index, params in enumerate(grid[method]):
             mfd = float(np.mean([s[0] for s in scores[(method, index)]]))
             mpd = float(max(s[1] for s in scores[(method, index)]))
-            feasible = mpd == 0.0 or method not in SAFE_METHODS
-            rows.append({"method": method, "params": params, "masked_frechet": mfd, "mpd": mpd, "feasible": feasible})
-            if feasible and (best is None or mfd < best[0]):
-                best = (mfd, params)
-        if best is not None:
-            chosen[method] = best[1]
+            settings.append({"method": method, "params": params, "masked_frechet": mfd, "mpd": mpd})
+        safe = [r for r in settings if r["mpd"] == 0.0] or settings
+        chosen[method] = min(safe, key=lambda r: r["masked_frechet"])["params"]
+        rows += [{**r, "feasible": r["mpd"] == 0.0} for r in settings]
     return rows, chosen

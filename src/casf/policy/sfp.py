@@ -130,12 +130,30 @@ class StreamingFlowPolicy(nn.Module):
             v = self.velocity(a, t, obs_n)
             return v if handler is None else handler(a, v)
 
+        safe = c.integrator == "euler" and hasattr(handler, "max_euler_step")
         a, t = start, 0.0
         for _ in range(horizon):
             for _ in range(c.steps_per_action):
-                a = step(field, a, t, dt)
+                a = self._safe_euler(handler, obs_n, a, t, dt) if safe else step(field, a, t, dt)
                 t += dt
             yield a
+
+    def _safe_euler(self, handler: ConstraintHandler, obs_n: Tensor, a: Tensor, t: float, dt: float) -> Tensor:
+        """One Euler step of length dt, split into sub-steps no longer than 0.9 × the handler's safe step.
+
+        With the barrier schedule this makes the discrete rollout keep every convex constraint
+        whatever the policy's speed (see :meth:`casf.CASF.max_euler_step`).
+        """
+        remaining = dt
+        while remaining > 0.0:
+            v = self.velocity(a, t, obs_n)
+            h = min(remaining, 0.9 * float(handler.max_euler_step(a, v).min()))
+            if remaining - h < 1e-9 * dt:
+                h = remaining
+            a = a + h * handler(a, v)
+            t += h
+            remaining -= h
+        return a
 
     def predict(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None = None, horizon: int | None = None) -> Tensor:
         """The streamed actions stacked: (B, horizon, D)."""

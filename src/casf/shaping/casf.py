@@ -147,6 +147,21 @@ class CASF(ConstraintHandler):
             c.reshape(batch),
         )
 
+    def max_euler_step(self, x: Tensor, v: Tensor) -> Tensor:
+        """Per sample, the largest Euler step Δt that provably keeps every convex constraint (barrier schedule).
+
+        Δt* = min over approaching constraints (v·n_k < 0) of (d_k + w_k α0_k) / |v·n_k|, from
+        d⁺ >= d − Δt |v·n| d / (d + w α0) > 0 (the shaped normal speed is at most |v·n| d / (d + w α0)).
+        +inf where nothing approaches, and everywhere for the paper schedule (no guarantee). Shapes (..., D) -> (...).
+        """
+        d, n, _, _ = self.gains(x, v)
+        if self.schedule != "barrier":
+            return torch.full(d.shape[:-1], float("inf"), dtype=d.dtype, device=d.device)
+        w = gaussian_influence(d, self.kappa.to(d))
+        approach = (-(n @ v.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+        room = d.clamp_min(0.0) + w * self.alpha.to(d)
+        return (room / approach).amin(-1)
+
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
         """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
         _, n, rho, c = self.gains(x, v)
