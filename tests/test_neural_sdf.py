@@ -72,7 +72,7 @@ def test_point_cloud_labels_follow_the_normals():
     directions = torch.nn.functional.normalize(torch.randn(4000, 3, generator=g), dim=-1)
     samples = samples_from_points(0.5 * directions, directions, n=4000)
     exact = Sphere([0.0, 0.0, 0.0], 0.5)(samples.points.double()).float()
-    near = samples.distances.abs() < 0.05
+    near = (samples.distances.abs() < 0.05) & (samples.distances.abs() > 1e-3)  # off the surface points (s = 0)
     assert (torch.sign(samples.distances[near]) == torch.sign(exact[near])).float().mean() > 0.97
     assert (samples.distances[near] - exact[near]).abs().mean() < 0.01
 
@@ -96,6 +96,6 @@ def test_bad_inputs():
 def test_learned_non_convex_obstacle_shapes_as_safely_as_the_exact_one():
     exact = u_shape()
     field, metrics = fitted(exact, [-0.6, -0.6], [0.6, 0.6], SDFFitConfig(hidden=64, depth=3, steps=1500, batch_size=2048))
-    result = shaping_comparison(exact, field, margin=metrics["p95_abs_error"] * metrics["diagonal"], starts=64)
+    result = shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"], starts=64)
     assert result["mpd_exact"] == 0.0 and result["mpd_learned"] == 0.0, result
     assert isinstance(CASF(field, schedule="barrier")(torch.zeros(3, 2), torch.ones(3, 2)), torch.Tensor)

@@ -138,7 +138,7 @@ def cmd_bench_sdf(args) -> None:
     for scene in args.scenes.split(","):
         field, metrics, mesh, exact, data = fit_source(f"scene:{scene}", _sdf_config(args), args.samples, not args.no_progress)
         if scene == "u-shape":
-            metrics.update(shaping_comparison(exact, field, margin=metrics["p95_abs_error"] * metrics["diagonal"]))
+            metrics.update(shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"]))
         rows.append(metrics)
         print(f"{scene:>8}: mean |φ−s| {100 * metrics['mean_abs_error']:.3f}% diag, p95 {100 * metrics['p95_abs_error']:.3f}%, "
               f"eikonal {metrics['eikonal_error']:.4f}, normals {metrics['normal_angle_deg']:.2f}°, sign {metrics['sign_accuracy']:.4f}, "

@@ -69,7 +69,8 @@ def shaping_comparison(exact: DistanceField, learned: NeuralSDF, margin: float, 
     """CASF-barrier Euler rollouts around a 2-D obstacle with the exact and the learned field; M.P.D. against the exact one.
 
     Straight-to-goal unit-speed field from below the obstacle to above it, Δt = 0.01, 500 steps.
-    The learned obstacle is inflated by ``margin`` (its validated p95 error): the guarantee holds for φ.
+    The learned obstacle is inflated by ``margin`` (its largest validated error near the surface): the
+    guarantee holds for φ >= margin, hence for the true distance.
     """
     g = torch.Generator().manual_seed(seed)
     x0 = torch.stack([torch.rand(starts, generator=g) * 1.6 - 0.8, torch.full((starts,), -0.9)], -1)

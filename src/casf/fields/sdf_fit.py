@@ -160,7 +160,9 @@ def sdf_metrics(field: DistanceField, samples: SDFSamples, band: float = 0.1) ->
 
     Errors are relative to the bounding-box diagonal, angles in degrees; the same errors inside
     (−band × diagonal <= s < 0, where only the sign matters to a shaper) come as ``inside_*``.
-    The sign accuracy counts band points on both sides farther than 0.5% of the diagonal from the surface.
+    The sign accuracy counts band points on both sides farther than 0.5% of the diagonal from the surface;
+    ``surface_max_error`` is the largest error within 2% of the diagonal of the surface — the margin by which
+    to inflate a learned obstacle so that keeping φ >= margin keeps the true distance >= 0 there.
     """
     diag = samples.diagonal
     s = samples.distances
@@ -178,6 +180,8 @@ def sdf_metrics(field: DistanceField, samples: SDFSamples, band: float = 0.1) ->
                         f"{prefix}eikonal_error": float((grad_norm[keep] - 1).abs().mean()),
                         f"{prefix}normal_angle_deg": float(angle[keep].mean())})
     out["sign_accuracy"] = float(((phi[signed] > 0) == (s[signed] > 0)).float().mean())
+    shell = s.abs() <= 0.02 * diag
+    out["surface_max_error"] = float(err[shell].max()) if shell.any() else float("nan")
     return out
 
 
