@@ -13,7 +13,6 @@ STAMP := $(VENV)/.casf-installed
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==$(TORCH_VERSION)
 	$(PY) -m pip install -q -e '.[bench,sdf,dev]'
 	touch $(STAMP)

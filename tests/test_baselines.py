@@ -88,3 +88,10 @@ def test_unknown_solver_and_bad_parameters():
         CBFQP(Sphere([0.0, 0.0], 0.5), gamma=0.0)
     with pytest.raises(ValueError, match="margin must be >= 0"):
         HardProjection(Sphere([0.0, 0.0], 0.5), margin=-1.0)
+
+
+def test_shaping_figure_has_a_panel_per_method(tmp_path):
+    from casf.plots.shaping_figure import plot_shaping
+
+    out = plot_shaping(tmp_path / "shaping.png", methods=("none", "cbf", "casf-barrier"), resolution=15)
+    assert out.stat().st_size > 10_000

@@ -99,3 +99,17 @@ def test_learned_non_convex_obstacle_shapes_as_safely_as_the_exact_one():
     result = shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"], starts=64)
     assert result["mpd_exact"] == 0.0 and result["mpd_learned"] == 0.0, result
     assert isinstance(CASF(field, schedule="barrier")(torch.zeros(3, 2), torch.ones(3, 2)), torch.Tensor)
+
+
+def test_sdf_figures_are_written(tmp_path, sphere_fit):
+    import trimesh
+
+    from casf.plots.sdf_figure import plot_sdf
+
+    field, _ = sphere_fit
+    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.4)
+    mesh.apply_translation([0.1, -0.1, 0.0])
+    out = plot_sdf(field, tmp_path / "sphere.png", [-0.3, -0.5, -0.4], [0.5, 0.3, 0.4], mesh=mesh, resolution=30)
+    assert out.stat().st_size > 10_000
+    flat = NeuralSDF(2, hidden=8, depth=1)
+    assert plot_sdf(flat, tmp_path / "u.png", [-0.5, -0.5], [0.5, 0.5], exact_field=u_shape(), resolution=30).is_file()

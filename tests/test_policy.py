@@ -4,7 +4,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 import torch
@@ -222,7 +221,7 @@ def test_ddp_two_cpu_processes_on_gloo(tmp_path):
 def test_bench_lasa_quick_end_to_end(tmp_path):
     out = tmp_path / "lasa.json"
     cmd = [sys.executable, "-m", "casf.cli", "bench", "lasa", "--quick", "--cache", str(tmp_path / "cache"), "--json", str(out),
-           "--trajectories", str(tmp_path / "t.npz"), "--no-progress"]
+           "--trajectories", str(tmp_path / "t.npz"), "--plots", str(tmp_path / "plots"), "--no-progress"]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "MPLBACKEND": "Agg"})
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(out.read_text())
@@ -231,6 +230,7 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
     assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
     assert "masked F.D. vs unshaped SFP" in done.stdout
+    assert (tmp_path / "plots" / "lasa_Sshape.png").stat().st_size > 10_000
     import numpy as np
 
     saved = np.load(tmp_path / "t.npz")

@@ -176,7 +176,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_sdf_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--samples", type=int, default=30_000, help="labelled training points")
-    parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--steps", type=int, default=2000)
     parser.add_argument("--hidden", type=int, default=64)
     parser.add_argument("--depth", type=int, default=3)
     parser.add_argument("--fourier", type=int, default=0, help="Fourier feature frequencies (0: none)")

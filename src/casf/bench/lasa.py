@@ -197,7 +197,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         paths[method] = rollout(policy, handler, start, shape.dt, steps, goal, protocol.goal_tolerance)[:, 0].numpy()
     rows = [{"task": name, "method": m, **trajectory_metrics(paths[m], paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)}
             for m in methods]
-    return ShapeRun(rows, {m: paths[m] for m in paths}, truth, shape, specs, policy)
+    return ShapeRun(rows, paths, truth, shape, specs, policy)
 
 
 TABLE_METRICS = (

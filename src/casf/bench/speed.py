@@ -36,6 +36,7 @@ def handlers(fields, k: int, compile: bool) -> dict[str, ConstraintHandler]:
     if k == 1:
         out["cbf-closed-form"] = CBFQP(fields)
     if compile:
+        torch._dynamo.reset()  # one compilation per configuration; otherwise dynamo's recompile limit falls back to eager
         out["casf-barrier-compiled"] = CASF(fields, schedule="barrier", compile=True)
     return out
 

@@ -137,7 +137,7 @@ class SDFFitConfig:
     fourier: int = 0
     fourier_scale: float = 1.0
     beta: float = 100.0
-    steps: int = 3000
+    steps: int = 2000
     batch_size: int = 4096
     lr: float = 3e-3
     lambda_mse: float = 1.0

@@ -21,7 +21,7 @@ def _evaluate(field: DistanceField, points: np.ndarray) -> np.ndarray:
 
 
 def _slice(ax, field, lo, hi, axes: tuple[int, int], fixed: float, resolution: int, exact_lines=None, exact_field=None):
-    """Filled contours of φ on the plane through ``fixed`` spanned by ``axes``; zero level white, the truth dashed red."""
+    """Filled contours of φ on the plane through ``fixed`` spanned by ``axes``; zero level black, the truth dashed red."""
     i, j = axes
     u, v = np.meshgrid(np.linspace(lo[i], hi[i], resolution), np.linspace(lo[j], hi[j], resolution))
     points = np.full((u.size, len(lo)), fixed)
@@ -33,7 +33,7 @@ def _slice(ax, field, lo, hi, axes: tuple[int, int], fixed: float, resolution: i
     phi = _evaluate(field, points).reshape(u.shape)
     bound = np.abs(phi).max()
     image = ax.contourf(u, v, phi, levels=24, cmap="RdBu", vmin=-bound, vmax=bound)
-    ax.contour(u, v, phi, levels=[0.0], colors="white", linewidths=2.0)
+    ax.contour(u, v, phi, levels=[0.0], colors="black", linewidths=2.0)
     if exact_field is not None:
         ax.contour(u, v, _evaluate(exact_field, points).reshape(u.shape), levels=[0.0], colors="red", linewidths=1.0, linestyles="--")
     for line in exact_lines or []:
@@ -44,7 +44,7 @@ def _slice(ax, field, lo, hi, axes: tuple[int, int], fixed: float, resolution: i
 
 
 def _surface(ax, vertices, faces, title: str, color: str) -> None:
-    ax.add_collection3d(Poly3DCollection(vertices[faces], facecolor=color, edgecolor="none", alpha=0.9, shade=True))
+    ax.add_collection3d(Poly3DCollection(vertices[faces], facecolors=color, linewidths=0.0, alpha=0.9, shade=True))
     lo, hi = vertices.min(0), vertices.max(0)
     centre, half = (lo + hi) / 2, (hi - lo).max() / 2
     ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half),
@@ -74,7 +74,7 @@ def plot_sdf(field: DistanceField, out: str | Path, lo, hi, mesh=None, exact_fie
                 lines = [] if section is None else [np.asarray(e) for e in section.discrete]
             image = _slice(ax, field, lo, hi, axes, centre[fixed_axis], resolution, lines)
             ax.set_title(f"slice {'xyz'[fixed_axis]} = {centre[fixed_axis]:.2f}")
-        fig.colorbar(image, ax=fig.axes, shrink=0.5, location="right", label="φ (learned); white: φ = 0, red dashed: true surface")
+        fig.colorbar(image, ax=fig.axes, shrink=0.5, location="right", label="φ (learned); black: φ = 0, red dashed: true surface")
         from skimage.measure import marching_cubes
 
         grid = [np.linspace(lo[d], hi[d], 64) for d in range(3)]
