@@ -4,7 +4,7 @@ The public API, re-exported here and kept stable:
 
 - distance fields: :class:`Sphere`, :class:`Box`, :class:`Cylinder`, :class:`Capsule`,
   :class:`HalfSpace`, :class:`InsideBox`, :class:`JointLimits`, :class:`Union`,
-  :class:`Intersection`, :class:`Negation`;
+  :class:`Intersection`, :class:`Negation`, :class:`Polygon` (2-D), :class:`NeuralSDF` (learned);
 - constraint handlers, each called as ``handler(x, v)``: :class:`CASF`,
   :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`.
 """
@@ -20,6 +20,8 @@ from casf.fields import (
     Intersection,
     JointLimits,
     Negation,
+    NeuralSDF,
+    Polygon,
     Sphere,
     Union,
 )
@@ -42,7 +44,9 @@ __all__ = [
     "Intersection",
     "JointLimits",
     "Negation",
+    "NeuralSDF",
     "NoShaping",
+    "Polygon",
     "Sphere",
     "Union",
 ]

@@ -3,6 +3,8 @@
 from casf.fields.base import DistanceField
 from casf.fields.bounds import InsideBox, JointLimits
 from casf.fields.compose import FieldStack, Intersection, Negation, Union, as_field_list
+from casf.fields.neural import NeuralSDF
+from casf.fields.polygon import Polygon
 from casf.fields.primitives import Box, Capsule, Cylinder, HalfSpace, Primitive, Sphere, box_distance
 
 __all__ = [
@@ -16,6 +18,8 @@ __all__ = [
     "Intersection",
     "JointLimits",
     "Negation",
+    "NeuralSDF",
+    "Polygon",
     "Primitive",
     "Sphere",
     "Union",
