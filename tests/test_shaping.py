@@ -222,11 +222,12 @@ def test_bad_input_errors():
         CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))
 
 
-def test_max_euler_step_is_safe_and_tight():
+@pytest.mark.parametrize("directional", [False, True])
+def test_max_euler_step_is_safe_and_tight(directional):
     """One Euler step of 0.99 Δt* never crosses the sphere; steps of 3 Δt* cross for fast head-on approaches."""
     g = torch.Generator().manual_seed(3)
     sphere = Sphere([0.0, 0.0], 0.5)
-    shaper = CASF(sphere, schedule="barrier", alpha=0.05, kappa=20.0, beta=-0.5)
+    shaper = CASF(sphere, schedule="barrier", alpha=0.05, kappa=20.0, beta=-0.5, directional=directional)
     x = torch.nn.functional.normalize(torch.randn(4000, 2, generator=g, dtype=F64), dim=-1) * (0.5 + 0.3 * torch.rand(4000, 1, generator=g, dtype=F64))
     v = -x * (1 + 20 * torch.rand(4000, 1, generator=g, dtype=F64)) + 0.3 * torch.randn(4000, 2, generator=g, dtype=F64)
     dt = shaper.max_euler_step(x, v)

@@ -151,16 +151,21 @@ class CASF(ConstraintHandler):
         """Per sample, the largest Euler step Δt that provably keeps every convex constraint (barrier schedule).
 
         Δt* = min over approaching constraints (v·n_k < 0) of (d_k + w_k α0_k) / |v·n_k|, from
-        d⁺ >= d − Δt |v·n| d / (d + w α0) > 0 (the shaped normal speed is at most |v·n| d / (d + w α0)).
-        +inf where nothing approaches, and everywhere for the paper schedule (no guarantee). Shapes (..., D) -> (...).
+        d⁺ >= d − Δt |v·n| d / (d + w α0) > 0 (the shaped normal speed is at most |v·n| d / (d + w α0));
+        w includes the approach gate in directional mode. +inf where nothing approaches, and
+        everywhere for the paper schedule (no guarantee). Shapes (..., D) -> (...).
         """
-        d, n, _, _ = self.gains(x, v)
+        check_points(x, self.dim, "x")
+        check_same_shape(x, v)
         if self.schedule != "barrier":
-            return torch.full(d.shape[:-1], float("inf"), dtype=d.dtype, device=d.device)
-        w = gaussian_influence(d, self.kappa.to(d))
-        approach = (-(n @ v.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-        room = d.clamp_min(0.0) + w * self.alpha.to(d)
-        return (room / approach).amin(-1)
+            return torch.full(x.shape[:-1], float("inf"), dtype=x.dtype, device=x.device)
+        vt = _batch_last(v)
+        d, n = self.constraints.transposed(_batch_last(x))
+        d = d - self.margin
+        w = self._influence_t(d, n, vt)
+        approach = (-(n * vt).sum(1)).clamp_min(0.0)  # (K, B)
+        room = d.clamp_min(0.0) + w * self.alpha.to(d)[:, None]
+        return (room / approach).amin(0).reshape(x.shape[:-1])
 
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
         """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
@@ -171,16 +176,21 @@ class CASF(ConstraintHandler):
         """Batch last: d (K, B), n (K, D, B), v (D, B) -> ρ (K, B), c (B)."""
         if self.margin:
             d = d - self.margin
-        kappa, alpha, beta = self.kappa.to(d)[:, None], self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (K, 1)
-        w = gaussian_influence(d, kappa)
-        if self.directional:
-            speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
-            w = w * approach_gate(-(n * v).sum(1) / speed, self.gate_width)
+        alpha, beta = self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (K, 1)
+        w = self._influence_t(d, n, v)
         c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
         p, q = normal_stiffness_ratio(d, alpha, self.schedule)
         excess = w * (p - beta * q).clamp_min(0.0)  # w (α − β)⁺ q
         rho = excess / (excess + c * q).clamp_min(torch.finfo(d.dtype).tiny)
         return rho, c
+
+    def _influence_t(self, d: Tensor, n: Tensor, v: Tensor | None) -> Tensor:
+        """w_k (K, B): the Gaussian influence, times the approach gate in directional mode."""
+        w = gaussian_influence(d, self.kappa.to(d)[:, None])
+        if self.directional:
+            speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
+            w = w * approach_gate(-(n * v).sum(1) / speed, self.gate_width)
+        return w
 
     def _front_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Batch last: xt, vt (D, B) -> normals (K, D, B), ρ (K, B), c (B)."""
