@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from casf.shaping.linalg import solve_psd_entries
+from casf.shaping.linalg import gram, solve_psd
 
 EXACT = 2  # constraints on the exact (compliance) route when K > D
 
@@ -73,26 +73,20 @@ def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> 
         n = normals[0]
         return (v - rho[0] * n * _dot(n, v)) / c
     if k <= dim:  # every constraint on the exact route, B = I
-        selected_rho = list(rho.unbind(0))
-        m = list((rho.sqrt().unsqueeze(1) * normals).unbind(0))  # √ρ_k n_k, each (D, B)
+        selected_rho = rho  # (S, B)
+        m = rho.sqrt().unsqueeze(1) * normals  # rows √ρ_k n_kᵀ, (S, D, B)
         b_inv_m, b_inv_v = m, v
     else:  # the most blocking constraints on the exact route, the rest in B
-        selected_rho, selected_n = [], []
-        rest = rho
+        chosen, rest = [], rho
         for _ in range(min(EXACT, dim)):
             rho_s, n_s, rest = _take_largest(rest, normals)
-            selected_rho.append(rho_s)
-            selected_n.append(n_s)
-        m = [r.sqrt() * n for r, n in zip(selected_rho, selected_n)]
-        gn = _stiffness(rest).unsqueeze(1) * normals  # (K, D, B)
-        b = [[(gn[:, i] * normals[:, j]).sum(0) + (1.0 if i == j else 0.0) for j in range(i + 1)] for i in range(dim)]
-        rhs = [torch.stack([*(m_s[i] for m_s in m), v[i]]) for i in range(dim)]  # row i of [Mₛ | v], (S + 1, B)
-        sol = torch.stack(solve_psd_entries(b, rhs), dim=1)  # (S + 1, D, B): B⁻¹ [Mₛ | v]
-        b_inv_m, b_inv_v = list(sol[:-1].unbind(0)), sol[-1]
-    s = len(m)
-    capacitance = [[_dot(m[i], b_inv_m[j]) + ((1.0 - selected_rho[i]) if i == j else 0.0) for j in range(i + 1)] for i in range(s)]
-    z = solve_psd_entries(capacitance, [_dot(m_i, b_inv_v) for m_i in m])
-    u = b_inv_v
-    for z_i, b_inv_m_i in zip(z, b_inv_m):
-        u = u - z_i * b_inv_m_i
-    return u / c
+            chosen.append((rho_s, n_s))
+        selected_rho = torch.stack([r for r, _ in chosen])
+        m = torch.stack([r.sqrt() * n for r, n in chosen])  # (S, D, B)
+        eye = torch.eye(dim, dtype=v.dtype, device=v.device).unsqueeze(-1)
+        b = eye + gram((_stiffness(rest).unsqueeze(1) * normals).transpose(0, 1), normals.transpose(0, 1))  # (D, D, B)
+        sol = solve_psd(b, torch.cat([m.transpose(0, 1), v.unsqueeze(1)], dim=1))  # B⁻¹ [Mₛ | v], (D, S + 1, B)
+        b_inv_m, b_inv_v = sol[:, :-1].transpose(0, 1), sol[:, -1]
+    capacitance = gram(m, b_inv_m) + torch.diag_embed((1.0 - selected_rho).T).permute(1, 2, 0)  # Λ + Mₛᵀ B⁻¹ Mₛ
+    z = solve_psd(capacitance, (m * b_inv_v).sum(1, keepdim=True))[:, 0]  # (S, B)
+    return (b_inv_v - (z.unsqueeze(1) * b_inv_m).sum(0)) / c
