@@ -22,13 +22,18 @@ Entries = list[list[Tensor]]  # a[i][j] for j <= i, each of shape (...)
 SMALL_BATCH = 256  # up to this many systems, LAPACK's per-call cost beats one pass per entry
 
 
+def _small(t: Tensor) -> bool:
+    """Eager and at most SMALL_BATCH systems (under torch.compile the entry-wise form fuses instead)."""
+    return t.shape[-1] <= SMALL_BATCH and not torch.compiler.is_compiling()
+
+
 def gram(a: Tensor, b: Tensor) -> Tensor:
     """G_st = Σ_x a_sx b_tx per sample, batch last: a (S, X, B), b (T, X, B) -> (S, T, B).
 
-    One einsum for small batches; one contiguous pass per entry for large ones (an einsum
+    One einsum for small eager batches; one contiguous pass per entry otherwise (an einsum
     over a trailing batch axis becomes a batched matmul of tiny matrices, slow on CPU).
     """
-    if a.shape[-1] <= SMALL_BATCH:
+    if _small(a):
         return torch.einsum("sxb,txb->stb", a, b)
     return torch.stack([torch.stack([(a_s * b_t).sum(0) for b_t in b]) for a_s in a])
 
@@ -36,11 +41,12 @@ def gram(a: Tensor, b: Tensor) -> Tensor:
 def solve_psd(A: Tensor, rhs: Tensor) -> Tensor:
     """X with A X = rhs for symmetric PSD A (n, n, B) and rhs (n, r, B), batch last.
 
-    Small batches: LAPACK's Cholesky, unless it reports a matrix that is not positive
-    definite; then, and for large batches, :func:`solve_psd_entries` (which drops dependent unknowns).
+    Small eager batches: LAPACK's Cholesky, unless it reports a matrix that is not positive
+    definite; then, for large batches and under torch.compile, :func:`solve_psd_entries`
+    (which drops dependent unknowns).
     """
     n = A.shape[0]
-    if A.shape[-1] <= SMALL_BATCH:
+    if _small(A):
         factor, info = torch.linalg.cholesky_ex(A.permute(2, 0, 1))
         if not bool(info.any()):
             return torch.cholesky_solve(rhs.permute(2, 0, 1), factor).permute(1, 2, 0)
