@@ -145,6 +145,12 @@ def single_thread():
         torch.set_num_threads(threads)
 
 
+def clearance_function(obstacles: Sequence) -> Callable[[np.ndarray], np.ndarray]:
+    """points (N, 2) -> the distance to the nearest obstacle (N,), in NumPy for the metrics."""
+    stack = FieldStack(obstacles)
+    return lambda points: stack(torch.as_tensor(points, dtype=torch.float64))[0].amin(-1).numpy()
+
+
 def trajectory_metrics(path: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray],
                        goal: np.ndarray, dt: float, protocol: LasaProtocol) -> dict:
     """The JSON metrics of one rollout (T, 2) against the unshaped rollout and the ground truth."""
@@ -182,10 +188,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
     policy = trained_policy(shape, protocol, config, cache, progress)
     specs = specs if specs is not None else default_obstacles(shape, protocol)
     obstacles = [field_from_spec(s, f"{name}[{i}]") for i, s in enumerate(specs)]
-    stack = FieldStack(obstacles)
-
-    def clearance(points: np.ndarray) -> np.ndarray:
-        return stack(torch.as_tensor(points, dtype=torch.float64))[0].amin(-1).numpy()
+    clearance = clearance_function(obstacles)
 
     truth = shape.demos[protocol.test_demo].numpy()
     start, goal = shape.demos[protocol.test_demo][:1].float(), shape.demos[protocol.test_demo][-1].float()

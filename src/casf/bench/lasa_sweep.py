@@ -16,10 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from casf.bench.lasa import LasaProtocol, default_obstacles, rollout, trained_policy
+from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, rollout, trained_policy
 from casf.data.lasa import load_lasa
 from casf.eval.metrics import masked_frechet, max_penetration_depth
-from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
 from casf.methods import make_handler
 from casf.policy import SFPConfig
@@ -44,10 +43,7 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         shape = load_lasa(name, protocol.downsample)
         policy = trained_policy(shape, protocol, config, cache, progress)
         obstacles = [field_from_spec(s) for s in default_obstacles(shape, protocol)]
-        stack = FieldStack(obstacles)
-
-        def clearance(points: np.ndarray) -> np.ndarray:
-            return stack(torch.as_tensor(points, dtype=torch.float64))[0].amin(-1).numpy()
+        clearance = clearance_function(obstacles)
 
         starts = torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float()
         goal = shape.demos[protocol.train_demos[0]][-1].float()
