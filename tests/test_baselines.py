@@ -95,3 +95,22 @@ def test_shaping_figure_has_a_panel_per_method(tmp_path):
 
     out = plot_shaping(tmp_path / "shaping.png", methods=("none", "cbf", "casf-barrier"), resolution=15)
     assert out.stat().st_size > 10_000
+
+
+def test_cbf_inside_two_opposing_obstacles_relaxes_instead_of_raising():
+    """Both rows ask to leave an obstacle at once along opposite normals: infeasible, so the slack takes it."""
+    spheres = Sphere(torch.tensor([[-0.2, 0.0], [0.2, 0.0]], dtype=F64), torch.tensor([0.3, 0.3], dtype=F64))
+    x = torch.tensor([[0.0, 0.0], [0.0, 0.1], [2.0, 2.0]], dtype=F64)
+    v = torch.tensor([[1.0, 0.0], [0.0, 0.0], [1.0, 0.0]], dtype=F64)
+    cbf = CBFQP(spheres, gamma=5.0)
+    u = cbf(x, v)
+    assert torch.isfinite(u).all()
+    assert cbf.last_slack.shape == (3, 2)
+    assert (cbf.last_slack[0] > 0).all() and torch.allclose(cbf.last_slack[0], cbf.last_slack[0].flip(0), atol=1e-3)
+    assert (cbf.last_slack[1:] == 0).all()  # inside both but both can be left upwards; far away: nothing relaxed
+    assert cbf.relaxed_samples == 1
+    # the relaxed optimum: the violation is shared evenly, and the velocity along the free axis is kept
+    assert abs(u[0, 0].item()) < 1e-3
+    cbf.reset_stats()
+    assert cbf.last_slack is None and cbf.relaxed_samples == 0
+    assert torch.equal(HardProjection(spheres)(x[:1], v[:1]), torch.zeros(1, 2, dtype=F64))

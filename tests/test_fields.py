@@ -220,3 +220,13 @@ def test_field_specs_build_fields_and_name_mistakes():
         field_from_spec({"type": "sphere", "center": [0, 0]})
     with pytest.raises(ValueError, match="radius must be non-negative"):
         field_from_spec({"type": "sphere", "center": [0, 0], "radius": -1})
+
+
+def test_convexity_flags_say_which_fields_the_tangent_bound_covers():
+    convex = [Sphere([0.0, 0.0], 1.0), Box([0.0, 0.0], [1.0, 1.0]), InsideBox([-1.0, -1.0], [1.0, 1.0]),
+              Intersection([Sphere([0.0, 0.0], 1.0), Sphere([0.5, 0.0], 1.0)])]
+    assert all(f.convex for f in convex)
+    assert not Negation(Sphere([0.0, 0.0], 1.0)).convex and Negation(HalfSpace([1.0, 0.0], 0.0)).convex
+    assert not Union([Sphere([0.0, 0.0], 1.0)], smoothness=0.1).convex
+    stack = FieldStack([Sphere([[0.0, 0.0], [1.0, 0.0]], 0.2), Union([Sphere([0.0, 0.0], 1.0), Negation(Sphere([0.0, 0.0], 3.0))])])
+    assert stack.convex.tolist() == [True, True, True, False] and not stack.all_convex

@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from casf import CASF, Sphere
+from casf import CASF, ConstraintHandler, Sphere
 from casf.data import make_windows
 from casf.integrators import integrate
 from casf.policy import SFPConfig, StreamingFlowPolicy, first_order_hold, load_policy, save_policy, stabilising_flow_sample, train_policy
@@ -101,14 +101,14 @@ def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
 def test_shaping_hook_is_called_on_every_integration_step():
     policy = trained(tiny_config(steps=20))[1].policy
 
-    class Counting(CASF):
+    class Counting(ConstraintHandler):
         calls = 0
 
         def _shape(self, x, v):
             Counting.calls += 1
-            return super()._shape(x, v)
+            return 0.5 * v
 
-    handler = Counting(Sphere([0.5, 0.0], 0.1))
+    handler = Counting()
     obs, start = torch.zeros(4, 2, 2), torch.zeros(4, 2)
     for method, evaluations in (("euler", 1), ("rk4", 4)):
         Counting.calls = 0
@@ -188,6 +188,7 @@ def test_bad_batches_and_inputs():
 
 
 DDP_SCRIPT = """
+import sys
 import torch
 from casf.data import make_windows
 from casf.policy import SFPConfig, StreamingFlowPolicy, train_policy
@@ -203,7 +204,7 @@ weights = torch.cat([p.detach().flatten() for p in policy.parameters()])
 gathered = [torch.zeros_like(weights) for _ in range(dist.get_world_size())]
 dist.all_gather(gathered, weights)
 assert torch.equal(gathered[0], gathered[1]), "ranks diverged"
-print("rank", dist.get_rank(), "ok", result.steps)
+sys.stdout.write(f"rank {dist.get_rank()} ok {result.steps}\\n"); sys.stdout.flush()
 dist.destroy_process_group()
 """
 
@@ -226,7 +227,7 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(out.read_text())
     assert {r["method"] for r in report["rows"]} == {"none", "projection", "cbf", "casf", "casf-barrier", "casf-directional"}
-    assert report["seed"] == 0 and "torch" in report["environment"] and report["command"].startswith("cli.py bench lasa")
+    assert report["seed"] == 0 and "torch" in report["environment"] and report["command"].startswith("casf bench lasa")
     barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
     assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
     assert "masked F.D. vs unshaped SFP" in done.stdout

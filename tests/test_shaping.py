@@ -7,7 +7,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from casf import CASF, Box, InsideBox, Sphere
+from casf import CASF, Box, HalfSpace, InsideBox, Sphere
 from casf.shaping.linalg import solve_psd_entries
 
 F64 = torch.float64
@@ -143,10 +143,10 @@ def test_k_greater_than_d_exact_when_constraints_are_blocked():
 
 @pytest.mark.parametrize("margin, floor", [(1e-9, 0.0), (0.0, -1e-13)])
 def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_not(margin, floor):
-    """Persistent pushes into two spheres and a box for 1,500 Euler steps at 0.9 of the documented step.
+    """Persistent pushes into two spheres and a box for 1,500 Euler steps, each the shaper's safe step under a cap.
 
-    With margin 0 the distance decays geometrically to the rounding of |x − c| − r (~1e-16);
-    a margin of 1e-9 keeps it strictly positive.
+    With margin 0 the distance decays to the rounding of |x − c| − r (~1e-16); a margin of
+    1e-9 keeps it strictly positive. The paper schedule, stepping the same cap, penetrates.
     """
     g = torch.Generator().manual_seed(7)
     obstacles = [Sphere(torch.tensor([[0.0, 0.0], [1.2, 0.4]], dtype=F64), torch.tensor([0.5, 0.3], dtype=F64)),
@@ -156,27 +156,17 @@ def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_n
     start = torch.randn(1000, 2, generator=g, dtype=F64) * 2.0
     start = start[(barrier.constraints(start)[0] > 0.05).all(-1)]
     target = torch.randn(len(start), 2, generator=g, dtype=F64) * 0.3  # aimed at the obstacles
-    speed = 1.0
-    dt = 0.9 * barrier.euler_step_bound / (speed / barrier.tangent_floor)
     for shaper, expect_safe in ((barrier, True), (paper, False)):
         x = start.clone()
         min_d = torch.full((len(x),), math.inf, dtype=F64)
         for _ in range(1500):
-            push = torch.nn.functional.normalize(target - x, dim=-1) * speed  # a persistent inward push
-            x = x + dt * shaper(x, push)
+            push = torch.nn.functional.normalize(target - x, dim=-1)  # a persistent inward push
+            x, _ = shaper.euler_step(x, push, 0.01)
             min_d = torch.minimum(min_d, barrier.constraints(x)[0].min(-1).values)
         if expect_safe:
             assert (min_d > floor).all(), f"{int((min_d <= floor).sum())} rollouts crossed, min d = {min_d.min():.3g}"
         else:
             assert (min_d < 0).any()
-
-
-def test_euler_step_bound():
-    assert CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=0.1, kappa=20.0).euler_step_bound == 0.1
-    steep = CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=1.0, kappa=100.0).euler_step_bound
-    d = torch.linspace(0, 1, 100001, dtype=F64)
-    assert 0 < steep <= (d + torch.exp(-100 * d**2)).min().item()
-    assert CASF(Sphere([0.0, 0.0], 1.0)).euler_step_bound == math.inf
 
 
 def psd_solve(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -238,3 +228,85 @@ def test_max_euler_step_is_safe_and_tight(directional):
     rash = x[finite] + 3.0 * dt[finite, None] * shaper(x[finite], v[finite])
     assert (sphere(rash) < 0).any()
     assert torch.isinf(CASF(sphere).max_euler_step(x, v)).all()
+
+
+def test_max_euler_step_on_and_inside_a_constraint_is_finite_and_documented():
+    """On or inside a constraint: 0 where the shaped velocity would go deeper, +inf where nothing approaches."""
+    walls = [InsideBox([0.0, 0.0], [1.0, 1.0])]
+    x = torch.tensor([[0.0, 0.5], [-0.1, 0.5], [0.0, 0.5], [-0.1, 0.5], [0.5, 0.5]], dtype=F64)
+    v = torch.tensor([[-1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]], dtype=F64)
+    for directional in (False, True):
+        shaper = CASF(walls, schedule="barrier", directional=directional)
+        step = shaper.max_euler_step(x, v)
+        assert not torch.isnan(step).any()
+        assert torch.isinf(step[[0, 1, 4]]).all()  # blocked (nothing left approaching) or not moving
+        assert step[2] >= 0.9  # departing: only the far wall, 1 away, bounds it
+        assert 0.0 < step[3] < math.inf  # sliding along the wall it is inside (β < 0: faster): only the far wall bounds it
+    # three walls blocked at once in 2-D (a corner with a third wall through it): a defined step that goes nowhere deeper
+    corner = CASF([InsideBox([0.0, 0.0], [1.0, 1.0]), HalfSpace([1.0, 1.0], 0.0)], schedule="barrier")
+    x0, v0 = torch.zeros(1, 2, dtype=F64), torch.tensor([[-1.0, -0.5]], dtype=F64)
+    step = corner.max_euler_step(x0, v0)
+    assert not torch.isnan(step).any() and (step >= 0).all()
+    x1, _ = corner.euler_step(x0, v0, 0.01)
+    assert corner.constraints(x1)[0].min() >= -1e-15
+
+
+def test_max_euler_step_is_zero_when_the_executed_velocity_would_go_deeper():
+    shaper = CASF(Sphere([0.0, 0.0], 1.0), schedule="paper")
+    barrier = CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=1e-300, kappa=1e-6)  # almost no shaping outside
+    x = torch.tensor([[0.0, 1.0 + 1e-3]], dtype=F64)
+    v = torch.tensor([[0.0, -1.0]], dtype=F64)
+    step = barrier.max_euler_step(x, v)
+    assert 0 < step.item() < 1.01e-3 + 1e-9  # d / a with ṽ ≈ v: the tangent bound, no more
+    assert torch.isinf(shaper.max_euler_step(x, v)).all()  # the paper schedule promises nothing
+
+
+@pytest.mark.parametrize("name", ["two-touching-spheres", "three-halfspaces-2d", "twenty-halfspaces-7d", "wedge",
+                                  "box-corner", "sphere-beside-halfspace", "inside-sphere-3d", "u-shape"])
+@pytest.mark.parametrize("directional", [False, True])
+def test_interacting_constraints_are_never_entered(name, directional):
+    """The cases of the interacting-constraints issue (and two non-convex ones), 200 rollouts at speed 10."""
+    from casf.bench.barrier import barrier_scenes, push_rollouts
+
+    scene = barrier_scenes()[name]
+    for margin, floor in ((0.0, -1e-12), (1e-9, 0.0)):
+        shaper = CASF(scene.fields, kappa=20.0, alpha=0.1, beta=0.0, schedule="barrier", directional=directional, margin=margin)
+        result = push_rollouts(shaper, scene, rollouts=200, speed=10.0, cap=0.01, steps=150, seed=1)
+        assert result["nonfinite"] == 0
+        assert result["min_clearance"] > floor if margin else result["min_clearance"] >= floor, result
+        if scene.convex:  # moving samples keep most of the nominal step
+            assert result["mean_step_fraction"] > 0.6, result
+
+
+def test_non_convex_fields_are_checked_at_the_end_of_the_step():
+    """Inside a sphere (concave distance), the tangent bound alone would let a sliding step leave; the check stops it."""
+    from casf import Negation
+
+    ball = Negation(Sphere([0.0, 0.0], 1.0))
+    shaper = CASF(ball, schedule="barrier", alpha=1e-300, kappa=1e-6)
+    x = torch.tensor([[0.0, 0.999]], dtype=F64)
+    v = torch.tensor([[1.0, 0.0]], dtype=F64)  # tangent: the first-order bound says any step is safe
+    assert torch.isinf(shaper.max_euler_step(x, v)).all()
+    x_next, h = shaper.euler_step(x, v, 1.0)
+    assert 0 < h.item() < 0.1 and ball(x_next).item() >= 0.1 * ball(x).item() - 1e-15
+    assert ball(x + 1.0 * v).item() < 0  # the whole step would have left the ball
+
+
+def test_euler_step_advances_each_sample_at_its_own_pace():
+    """A sample pressed against a wall takes short steps; one in free space takes the whole step."""
+    from casf.integrators import handler_euler
+
+    shaper = CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier")
+    x = torch.tensor([[-1.05, 0.0], [5.0, 5.0]], dtype=F64)
+    v = torch.tensor([[40.0, 0.0], [1.0, 0.0]], dtype=F64)
+    _, h = shaper.euler_step(x, v, 0.01)
+    assert h[0] < 0.01 and h[1] == 0.01
+    calls = []
+
+    def field(a, t):
+        calls.append(t.clone())
+        return v
+    out = handler_euler(field, shaper, x, 0.0, 0.01)
+    assert torch.allclose(out[1], x[1] + 0.01 * v[1])  # one whole step, not shortened by its neighbour
+    assert len(calls) > 1 and calls[1][1] >= 0.01 - 1e-15  # later passes leave the finished sample's time at dt
+    assert shaper.constraints(out)[0].min() > 0

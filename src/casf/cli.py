@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import sys
 from pathlib import Path
 
@@ -14,6 +15,10 @@ DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 def _ints(text: str) -> list[int]:
     return [int(t) for t in text.split(",") if t]
+
+
+def _floats(text: str) -> list[float]:
+    return [float(t) for t in text.split(",") if t]
 
 
 def cmd_plot_shaping(args) -> None:
@@ -38,7 +43,20 @@ def cmd_bench_speed(args) -> None:
     )
     print(format_table(rows))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, seed=args.seed, device=args.device, dtype=args.dtype)}")
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, device=args.device, dtype=args.dtype)}")
+
+
+def cmd_bench_barrier(args) -> None:
+    from casf.bench.barrier import format_table, run_barrier
+    from casf.bench.report import write_report
+
+    scenes = args.scenes.split(",") if args.scenes else None
+    rows = run_barrier(scenes=scenes, rollouts=args.rollouts, steps=args.steps, cap=args.cap, speeds=_floats(args.speeds),
+                       alpha=args.alpha, kappa=args.kappa, seed=args.seed,
+                       progress=None if args.no_progress else (lambda row: print(row, file=sys.stderr, flush=True)))
+    print(format_table(rows))
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='barrier-interacting-constraints', dtype='float64')}")
 
 
 def _lasa_setup(args):
@@ -66,7 +84,7 @@ def _write_lasa_outputs(args, runs, protocol, config) -> None:
     rows = [row for run in runs for row in run.rows]
     print(format_table(rows))
     if args.json:
-        path = write_report(args.json, rows, seed=args.seed, task="lasa", protocol=asdict(protocol), policy=config.to_dict(),
+        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="lasa", protocol=asdict(protocol), policy=config.to_dict(),
                             method_params=METHOD_PARAMS, int_violation_dt="10 x the LASA time step of the shape (seconds)")
         print(f"wrote {path}")
     if args.trajectories:
@@ -104,7 +122,7 @@ def cmd_bench_lasa_sweep(args) -> None:
     for method, params in chosen.items():
         print(f"  {method}: {params}")
     if args.json:
-        print(f"wrote {write_report(args.json, rows, seed=args.seed, task='lasa-sweep', shapes=shapes, chosen=chosen, protocol=asdict(protocol), policy=config.to_dict())}")
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='lasa-sweep', shapes=shapes, chosen=chosen, protocol=asdict(protocol), policy=config.to_dict())}")
 
 
 def _sdf_config(args):
@@ -147,7 +165,7 @@ def cmd_bench_sdf(args) -> None:
         if args.plots:
             print(f"wrote {plot_sdf(field, Path(args.plots) / f'sdf_{scene}.png', data.lo.numpy(), data.hi.numpy(), mesh, exact, title=scene)}")
     if args.json:
-        print(f"wrote {write_report(args.json, rows, seed=args.seed, task='neural-sdf', config=vars(_sdf_config(args)))}")
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='neural-sdf', config=vars(_sdf_config(args)))}")
 
 
 def cmd_demo(args) -> None:
@@ -211,6 +229,19 @@ def build_parser() -> argparse.ArgumentParser:
     speed.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
     speed.set_defaults(func=cmd_bench_speed)
 
+    barrier = bench.add_parser("barrier", help="the barrier's Euler guarantee with many constraints at once: pushed rollouts")
+    barrier.add_argument("--scenes", help="comma-separated scenes (default: all; see casf.bench.barrier)")
+    barrier.add_argument("--rollouts", type=int, default=1000)
+    barrier.add_argument("--steps", type=int, default=300, help="Euler steps per rollout")
+    barrier.add_argument("--cap", type=float, default=0.01, help="the nominal step; each sample takes min(cap, its safe step)")
+    barrier.add_argument("--speeds", default="1,10", help="comma-separated push speeds")
+    barrier.add_argument("--alpha", type=float, default=0.1, help="α0 of the barrier schedule")
+    barrier.add_argument("--kappa", type=float, default=20.0)
+    barrier.add_argument("--json", help="write the rows, command, seed and versions here")
+    barrier.add_argument("--seed", type=int, default=0)
+    barrier.add_argument("--no-progress", action="store_true")
+    barrier.set_defaults(func=cmd_bench_barrier)
+
     lasa = bench.add_parser("lasa", help="LASA with obstacles: train an SFP per shape, every method, Table II")
     lasa.add_argument("--shapes", help="comma-separated LASA shapes (default: the paper's 9; --quick: Sshape)")
     lasa.add_argument("--methods", help="comma-separated methods (default: all)")
@@ -252,8 +283,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
-    args.func(args)
+    """Run a command. A user's mistake (a ValueError from checked input, a missing file) prints
+    ``casf: error: ...`` and exits 2, as argparse does for bad options; anything else is a bug and
+    keeps its traceback."""
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    args.command_line = shlex.join(["casf", *argv])
+    try:
+        args.func(args)
+    except (ValueError, FileNotFoundError) as err:
+        parser.exit(2, f"casf: error: {err}\n")
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor, nn
 
 from casf.checks import check_finite, check_points, check_same_shape
@@ -41,6 +42,31 @@ class ConstraintHandler(nn.Module):
         check_same_shape(x, v)
         check_finite(v, "v")
         return self._shape(x, v)
+
+    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float) -> tuple[Tensor, Tensor]:
+        """One Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt; x, v (..., D), dt scalar or (...).
+
+        This default takes the whole step, h = dt: the handler promises nothing in discrete
+        time. Handlers with a discrete-time guarantee (the barrier CASF) shorten h per sample.
+        """
+        h = self._step_lengths(x, v, dt)
+        return x + h.unsqueeze(-1) * self(x, v), h
+
+    def _step_lengths(self, x: Tensor, v: Tensor, dt: Tensor | float) -> Tensor:
+        """dt as a tensor of shape x.shape[:-1], checked finite and >= 0 (x and v checked too)."""
+        if self.dim is not None:
+            check_points(x, self.dim, "x")
+        check_same_shape(x, v)
+        check_finite(v, "v")
+        h = torch.as_tensor(dt, dtype=x.dtype, device=x.device)
+        try:
+            h = h.expand(x.shape[:-1])
+        except RuntimeError as err:
+            raise ValueError(f"dt must be a scalar or of shape {tuple(x.shape[:-1])}, got {tuple(h.shape)}") from err
+        check_finite(h, "dt")
+        if bool((h < 0).any()):
+            raise ValueError(f"dt must be >= 0, got a minimum of {h.min().item()}")
+        return h
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         raise NotImplementedError

@@ -2,16 +2,20 @@
 
 One step function per method, all with the signature ``step(f, a, t, dt) -> a⁺``
 for a of shape (..., D) and scalar t, dt. A constraint handler shapes the field
-by wrapping f, so every evaluation inside a step is shaped.
+by wrapping f, so every evaluation inside a step is shaped. :func:`handler_euler`
+is the Euler step that lets the handler choose each sample's sub-steps (the
+barrier's discrete-time guarantee).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 
+import torch
 from torch import Tensor
 
 VelocityField = Callable[[Tensor, float], Tensor]
+MAX_SUBSTEPS = 100  # per Euler step and sample; what is left after them is held (no motion)
 
 
 def euler_step(f: VelocityField, a: Tensor, t: float, dt: float) -> Tensor:
@@ -53,3 +57,25 @@ def integrate(f: VelocityField, a0: Tensor, t0: float, t1: float, steps: int, me
     for i in range(steps):
         a = step(f, a, t0 + i * dt, dt)
         yield a
+
+
+def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: Tensor | float, dt: float,
+                  max_substeps: int = MAX_SUBSTEPS) -> Tensor:
+    """Advance every sample by dt of flow time with Euler sub-steps that ``handler.euler_step`` chooses per sample.
+
+    a (B, D); t scalar or (B,); f(a, t) -> nominal velocities (B, D) for per-sample times t (B,).
+    Each pass evaluates f on the whole batch and moves sample i by its own h_i <= its remaining
+    time (masks, no loop over samples): a sample next to a constraint takes short steps without
+    shortening anybody else's. A handler without a discrete-time guarantee takes h = dt: one
+    pass, the plain Euler step. After ``max_substeps`` passes a sample still short of dt keeps
+    its state for the rest of the step (a stall is safe; it is not expected in practice).
+    """
+    remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
+    t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
+    done = 1e-9 * dt
+    for _ in range(max_substeps):
+        a, h = handler.euler_step(a, f(a, t), remaining)
+        remaining, t = remaining - h, t + h
+        if bool((remaining <= done).all()):
+            break
+    return a

@@ -2,7 +2,10 @@
 
 Both solve u* = argmin ½‖u − v‖² s.t. n_k·u >= b_k over their active constraints
 (:func:`solve_halfspace_qp`); they differ only in which constraints are active
-and in the bound b_k.
+and in the bound b_k. Where the rows contradict each other the slack-relaxed
+optimum is returned instead (never an exception), and the slack of the last call
+is kept in ``last_slack`` (..., K) — zero where every row holds — with a running
+count of relaxed samples in ``relaxed_samples`` (reset with :meth:`reset_stats`).
 """
 
 from __future__ import annotations
@@ -11,7 +14,7 @@ from collections.abc import Sequence
 
 from torch import Tensor
 
-from casf.baselines.halfspace_qp import check_solver, solve_halfspace_qp
+from casf.baselines.halfspace_qp import SLACK_WEIGHT, check_solver, constraint_slack, solve_halfspace_qp
 from casf.fields import DistanceField
 from casf.handler import ConstraintHandler
 
@@ -19,10 +22,19 @@ from casf.handler import ConstraintHandler
 class _HalfSpaceFilter(ConstraintHandler):
     """A handler whose result is the QP over the half-spaces ``_bounds`` returns."""
 
-    def __init__(self, fields, solver: str, fast_path: bool):
+    def __init__(self, fields, solver: str, fast_path: bool, slack_weight: float):
         super().__init__(fields)
+        if not slack_weight > 0.0:
+            raise ValueError(f"slack_weight must be > 0, got {slack_weight}")
         self.solver = check_solver(solver)
         self.fast_path = bool(fast_path)
+        self.slack_weight = float(slack_weight)
+        self.last_slack: Tensor | None = None
+        self.relaxed_samples = 0
+
+    def reset_stats(self) -> None:
+        """Forget the last slack and zero the count of relaxed samples."""
+        self.last_slack, self.relaxed_samples = None, 0
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
         raise NotImplementedError
@@ -30,7 +42,10 @@ class _HalfSpaceFilter(ConstraintHandler):
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         d, n = self.constraints(x)
         bounds, active = self._bounds(d)
-        return solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path)
+        u = solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path, self.slack_weight)
+        self.last_slack = constraint_slack(u, n, bounds, active)
+        self.relaxed_samples += int((self.last_slack > 0).any(-1).sum())
+        return u
 
 
 class HardProjection(_HalfSpaceFilter):
@@ -41,10 +56,11 @@ class HardProjection(_HalfSpaceFilter):
     constraints solved jointly (not projected one after another).
     """
 
-    def __init__(self, fields: DistanceField | Sequence[DistanceField], margin: float = 0.0, *, solver: str = "daqp"):
+    def __init__(self, fields: DistanceField | Sequence[DistanceField], margin: float = 0.0, *, solver: str = "daqp",
+                 slack_weight: float = SLACK_WEIGHT):
         if not margin >= 0.0:
             raise ValueError(f"margin must be >= 0, got {margin}")
-        super().__init__(fields, solver, fast_path=True)
+        super().__init__(fields, solver, fast_path=True, slack_weight=slack_weight)
         self.margin = float(margin)
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
@@ -58,7 +74,9 @@ class CBFQP(_HalfSpaceFilter):
     {d_k >= 0} forward-invariant. Samples where at most one constraint binds use
     the closed form (all of them when K = 1); the rest go to ``solver`` through
     ``qpsolvers`` (``"daqp"`` default; ``"quadprog"``, ``"osqp"`` where installed).
-    ``closed_form=False`` sends every sample to the solver.
+    ``closed_form=False`` sends every sample to the solver. Inside several obstacles at once
+    the rows can contradict each other: the sample then gets the slack relaxation
+    (``slack_weight`` ρ, module docstring) and is counted in ``relaxed_samples``.
     """
 
     def __init__(
@@ -68,10 +86,11 @@ class CBFQP(_HalfSpaceFilter):
         solver: str = "daqp",
         *,
         closed_form: bool = True,
+        slack_weight: float = SLACK_WEIGHT,
     ):
         if not gamma > 0.0:
             raise ValueError(f"gamma must be > 0, got {gamma}")
-        super().__init__(fields, solver, fast_path=closed_form)
+        super().__init__(fields, solver, fast_path=closed_form, slack_weight=slack_weight)
         self.gamma = float(gamma)
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:

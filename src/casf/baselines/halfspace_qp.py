@@ -7,6 +7,16 @@ and whose projection onto that constraint satisfies all the others, has the
 closed-form optimum u = v + (b_j − n_j·v)⁺ n_j (KKT with one multiplier). The
 remaining samples, where several constraints interact, go to a real QP solver
 through ``qpsolvers`` one by one (NumPy at the edge; they are the rare case).
+
+Where the constraints contradict each other (a CBF state inside two obstacles
+whose normals oppose: both ask to move out at once), the hard QP has no solution
+and the sample gets the standard slack relaxation instead,
+
+    (u*, δ*) = argmin ½‖u − v‖² + ½ ρ ‖δ‖²  s.t.  n_k·u >= b_k − δ_k,
+
+which always has one (δ >= 0 holds at the optimum without being imposed: a
+negative δ_k only tightens its row). The slack δ_k = (b_k − n_k·u*)⁺ of the
+returned u is what :func:`constraint_slack` reports.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ import torch
 from torch import Tensor
 
 FEASIBILITY_TOL = 1e-9
+SLACK_WEIGHT = 1e4  # ρ of the relaxation: violating a row by δ costs as much as a velocity change of 100 δ
 
 
 def check_solver(solver: str) -> str:
@@ -26,11 +37,13 @@ def check_solver(solver: str) -> str:
     return solver
 
 
-def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, fast_path: bool = True) -> Tensor:
+def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, fast_path: bool = True,
+                       slack_weight: float = SLACK_WEIGHT) -> Tensor:
     """u* for v (..., D), unit normals (..., K, D), bounds b (..., K), active (..., K) bool.
 
     ``fast_path=False`` sends every sample with an active constraint to the solver
-    (the per-sample loop a user of a QP library would write).
+    (the per-sample loop a user of a QP library would write). Infeasible samples get the
+    slack-relaxed optimum with weight ``slack_weight`` (ρ); never an exception.
     """
     slack = (normals @ v.unsqueeze(-1)).squeeze(-1) - bounds  # n·v − b, (..., K)
     violated = active & (slack < 0)
@@ -46,11 +59,17 @@ def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tenso
     else:
         todo = active.any(-1)
     if bool(todo.any()):
-        u[todo] = _solve_each(v[todo], normals[todo], bounds[todo], active[todo], solver)
+        u[todo] = _solve_each(v[todo], normals[todo], bounds[todo], active[todo], solver, slack_weight)
     return u
 
 
-def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str) -> Tensor:
+def constraint_slack(u: Tensor, normals: Tensor, bounds: Tensor, active: Tensor) -> Tensor:
+    """δ_k = (b_k − n_k·u)⁺ on active rows, 0 elsewhere (..., K): by how much u misses each constraint."""
+    miss = (bounds - (normals @ u.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
+    return torch.where(active & (miss > FEASIBILITY_TOL), miss, torch.zeros_like(miss))
+
+
+def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, slack_weight: float) -> Tensor:
     """Per-sample solver calls: v (S, D), normals (S, K, D), bounds (S, K), active (S, K) -> (S, D)."""
     v_np = v.detach().cpu().double().numpy()
     n_np = normals.detach().cpu().double().numpy()
@@ -61,10 +80,22 @@ def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solv
     for i in range(v_np.shape[0]):
         rows = mask[i]
         u = qpsolvers.solve_qp(eye, -v_np[i], -n_np[i][rows], -b_np[i][rows], solver=solver)
-        if u is None:
-            raise RuntimeError(
-                f"the velocity QP is infeasible (solver {solver!r}) for sample {i} of {v_np.shape[0]}: "
-                f"{int(rows.sum())} active constraints with bounds {b_np[i][rows].tolist()}"
-            )
-        out[i] = u
+        out[i] = u if u is not None else _relaxed(v_np[i], n_np[i][rows], b_np[i][rows], solver, slack_weight)
     return torch.from_numpy(out).to(v)
+
+
+def _relaxed(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray, solver: str, slack_weight: float) -> np.ndarray:
+    """The slack-relaxed optimum u* (D,) for contradictory rows normals (m, D) u >= bounds (m,).
+
+    Variables z = (u, δ): P = diag(I, ρ I), q = (−v, 0), rows −N u − δ <= −b. Always feasible;
+    if even this fails numerically, the least-squares compromise of the rows' bounds alone,
+    u = N⁺ b, is returned (the velocity that misses the rows least, ignoring v).
+    """
+    dim, m = v.shape[0], normals.shape[0]
+    p = np.diag(np.concatenate([np.ones(dim), np.full(m, slack_weight)]))
+    q = np.concatenate([-v, np.zeros(m)])
+    g = -np.concatenate([normals, np.eye(m)], axis=1)
+    z = qpsolvers.solve_qp(p, q, g, -bounds, solver=solver)
+    if z is None:
+        return np.linalg.lstsq(normals, bounds, rcond=None)[0]
+    return z[:dim]

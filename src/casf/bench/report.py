@@ -37,11 +37,11 @@ def environment(device: str = "cpu") -> dict:
     return info
 
 
-def write_report(path: str | Path, rows: list[dict], *, seed: int, device: str = "cpu", **extra) -> Path:
-    """Write {"command", "seed", "environment", ..., "rows"} as JSON to ``path``."""
+def write_report(path: str | Path, rows: list[dict], *, command: str, seed: int, device: str = "cpu", **extra) -> Path:
+    """Write {"command", "seed", "environment", ..., "rows"} as JSON to ``path``; ``command`` is the exact command line."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    report = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]), "seed": seed,
+    report = {"command": command, "seed": seed,
               "environment": environment(device), **extra, "rows": rows}
     path.write_text(json.dumps(report, indent=2))
     return path

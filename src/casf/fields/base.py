@@ -33,9 +33,16 @@ class DistanceField(nn.Module):
 
     ``unit_gradient`` says whether ‖∇d‖ = 1 holds exactly (exact SDFs); handlers
     normalise the gradients of fields where it does not.
+
+    ``convex`` says whether d is a convex function of x (the exact signed distance of a
+    convex set, or an affine function), so that d(x + h u) >= d(x) + h ∇d(x)·u for every
+    step h u — with ∇d any subgradient, including the fallbacks on medial axes. The
+    barrier's Euler step bound relies on it; steps against non-convex fields are checked
+    at their end instead (:meth:`casf.CASF.euler_step`).
     """
 
     unit_gradient: bool = False
+    convex: bool = False
 
     def __init__(self, dim: int):
         super().__init__()
@@ -47,6 +54,10 @@ class DistanceField(nn.Module):
     def num_components(self) -> int:
         """K, the number of constraints the handlers see in this field."""
         return 1
+
+    def component_convexity(self) -> list[bool]:
+        """Per component (K entries): is its distance a convex function of x?"""
+        return [self.convex] * self.num_components
 
     def forward(self, x: Tensor) -> Tensor:
         """Signed distance d(x), shape x.shape[:-1]."""

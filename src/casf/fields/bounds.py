@@ -26,6 +26,7 @@ class InsideBox(DistanceField):
     """
 
     unit_gradient = True
+    convex = True  # every component is affine
 
     def __init__(self, lower, upper):
         lower = as_parameter(lower, "lower", ndim=(1,))

@@ -16,7 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from casf.fields.base import DistanceField, nearest_component
-from casf.fields.primitives import Primitive, concatenate
+from casf.fields.primitives import HalfSpace, Primitive, concatenate
 
 
 def as_field_list(fields: DistanceField | Sequence[DistanceField], name: str = "fields") -> list[DistanceField]:
@@ -47,6 +47,9 @@ class FieldStack(nn.Module):
         self.fields = nn.ModuleList(_merge_consecutive(items))
         self.num_components = sum(f.num_components for f in self.fields)
         self.unit_gradient = all(f.unit_gradient for f in self.fields)
+        convexity = [c for f in self.fields for c in f.component_convexity()]
+        self.register_buffer("convex", torch.tensor(convexity, dtype=torch.bool), persistent=False)  # (K,)
+        self.all_convex = all(convexity)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Distances (..., K) and unit normals (..., K, D) of every component (no input checks)."""
@@ -102,10 +105,15 @@ class Union(DistanceField):
         self.members = nn.ModuleList(items)
         self.stack = FieldStack(items) if smoothness == 0.0 else None
         self.unit_gradient = smoothness == 0.0 and all(f.unit_gradient for f in items)
+        self.convex = smoothness == 0.0 and all(f.convex for f in items)  # min of convex functions is not convex
 
     @property
     def num_components(self) -> int:
         return self.stack.num_components if self.stack is not None else 1
+
+    def component_convexity(self) -> list[bool]:
+        """With s = 0 each member's components stand alone, so each keeps its own convexity."""
+        return self.stack.convex.tolist() if self.stack is not None else [False]
 
     def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
         d, g = _member_values(self.members, x)  # (..., n), (..., n, D)
@@ -133,6 +141,7 @@ class Intersection(DistanceField):
         super().__init__(items[0].dim)
         self.members = nn.ModuleList(items)
         self.unit_gradient = all(f.unit_gradient for f in items)
+        self.convex = all(f.convex for f in items)  # the max of convex functions is convex
 
     def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
         d, g = _member_values(self.members, x)
@@ -144,13 +153,17 @@ class Intersection(DistanceField):
 
 
 class Negation(DistanceField):
-    """The complement of a field's forbidden set: d = −d_f, ∇d = −∇d_f (e.g. stay inside a sphere)."""
+    """The complement of a field's forbidden set: d = −d_f, ∇d = −∇d_f (e.g. stay inside a sphere).
+
+    Concave where d_f is convex, so not convex (unless d_f is affine, as for a half-space).
+    """
 
     def __init__(self, field: DistanceField):
         (field,) = as_field_list(field, "field")
         super().__init__(field.dim)
         self.field = field
         self.unit_gradient = field.unit_gradient
+        self.convex = isinstance(field, HalfSpace)
 
     def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
         d, g = self.field._distance_and_gradient(x)

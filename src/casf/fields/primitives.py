@@ -28,6 +28,7 @@ class Primitive(DistanceField):
 
     params: tuple[str, ...] = ()
     unit_gradient = True
+    convex = True  # exact SDFs of convex shapes (and affine half-spaces)
 
     def _set_params(self, **tensors: Tensor) -> None:
         counts = {name: t.shape[0] for name, t in tensors.items()}

@@ -20,8 +20,8 @@ import torch
 from torch import Tensor, nn
 
 from casf.checks import check_finite
-from casf.handler import ConstraintHandler
-from casf.integrators import stepper
+from casf.handler import ConstraintHandler, NoShaping
+from casf.integrators import handler_euler, stepper
 from casf.policy.config import SFPConfig
 from casf.policy.flows import stabilising_flow_sample
 from casf.policy.network import StateEncoder, VelocityNet
@@ -89,9 +89,9 @@ class StreamingFlowPolicy(nn.Module):
         return batch["obs"], batch["action"]
 
     # ---- inference ----
-    def velocity(self, a: Tensor, t: float, obs_n: Tensor) -> Tensor:
-        """v_θ in physical units per unit flow time: scale ⊙ v_θ(normalise(a), t | h); a (B, D) -> (B, D)."""
-        t_batch = torch.full(a.shape[:1], t, dtype=a.dtype, device=a.device)
+    def velocity(self, a: Tensor, t: Tensor | float, obs_n: Tensor) -> Tensor:
+        """v_θ in physical units per unit flow time: scale ⊙ v_θ(normalise(a), t | h); a (B, D), t scalar or (B,) -> (B, D)."""
+        t_batch = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:1])
         v_n = self.net(self.action_normalizer.normalize(a), t_batch, obs_n)
         return self.action_normalizer.scale(a) * v_n
 
@@ -130,30 +130,19 @@ class StreamingFlowPolicy(nn.Module):
             v = self.velocity(a, t, obs_n)
             return v if handler is None else handler(a, v)
 
-        safe = c.integrator == "euler" and hasattr(handler, "max_euler_step")
+        def nominal(a: Tensor, t: Tensor) -> Tensor:
+            return self.velocity(a, t, obs_n)
+
+        shaper = NoShaping() if handler is None else handler
         a, t = start, 0.0
         for _ in range(horizon):
             for _ in range(c.steps_per_action):
-                a = self._safe_euler(handler, obs_n, a, t, dt) if safe else step(field, a, t, dt)
+                if c.integrator == "euler":  # the handler picks each sample's safe sub-steps
+                    a = handler_euler(nominal, shaper, a, t, dt)
+                else:
+                    a = step(field, a, t, dt)
                 t += dt
             yield a
-
-    def _safe_euler(self, handler: ConstraintHandler, obs_n: Tensor, a: Tensor, t: float, dt: float) -> Tensor:
-        """One Euler step of length dt, split into sub-steps no longer than 0.9 × the handler's safe step.
-
-        With the barrier schedule this makes the discrete rollout keep every convex constraint
-        whatever the policy's speed (see :meth:`casf.CASF.max_euler_step`).
-        """
-        remaining = dt
-        while remaining > 0.0:
-            v = self.velocity(a, t, obs_n)
-            h = min(remaining, 0.9 * float(handler.max_euler_step(a, v).min()))
-            if remaining - h < 1e-9 * dt:
-                h = remaining
-            a = a + h * handler(a, v)
-            t += h
-            remaining -= h
-        return a
 
     def predict(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None = None, horizon: int | None = None) -> Tensor:
         """The streamed actions stacked: (B, horizon, D)."""

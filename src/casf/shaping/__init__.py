@@ -2,6 +2,6 @@
 
 from casf.shaping.casf import CASF
 from casf.shaping.metric import apply_inverse_metric, dense_metric
-from casf.shaping.schedules import approach_gate, barrier_step_bound, gaussian_influence
+from casf.shaping.schedules import approach_gate, gaussian_influence
 
-__all__ = ["CASF", "apply_inverse_metric", "approach_gate", "barrier_step_bound", "dense_metric", "gaussian_influence"]
+__all__ = ["CASF", "apply_inverse_metric", "approach_gate", "dense_metric", "gaussian_influence"]

@@ -7,13 +7,16 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from casf.checks import as_parameter, check_points, check_same_shape, require_positive
+from casf.checks import as_parameter, check_finite, check_points, check_same_shape, require_positive
 from casf.fields import DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
-from casf.shaping.schedules import SCHEDULES, approach_gate, barrier_step_bound, gaussian_influence, normal_stiffness_ratio
+from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
 
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
+STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
+MAX_HALVINGS = 30  # step halvings against a non-convex field before the sample holds (2⁻³⁰ ≈ 1e-9)
+ROUNDING = 256  # τ / (eps ‖v‖): approach speeds below it are rounding, not motion
 
 
 class CASF(ConstraintHandler):
@@ -27,14 +30,16 @@ class CASF(ConstraintHandler):
     - ``"paper"``: constant α (default 20). Slows motion into a constraint
       (normal eigenvalue 1 + wα) but cannot stop it: no guarantee.
     - ``"barrier"``: α(d) = α0 / d (``alpha`` is α0, default 0.1), infinite on
-      the boundary and inside. **Guarantee**: the shaped normal speed is
-      |ṽ·n| <= |v·n| d / (d + w α0), so in continuous time d decays at most
-      exponentially and the set {d >= 0} is forward-invariant. For an Euler
-      step x⁺ = x + Δt ṽ and one convex constraint (distance convex, e.g. a
-      sphere, box, capsule, cylinder, half-space), d(x⁺) > 0 whenever
-      d(x) > 0 and Δt ‖v‖ < h* = min_d (d + α0 e^{−κd²}) — see
-      :attr:`euler_step_bound` (h* = α0 when α0 √(2κ/e) <= 1). Computed in the
-      compliance form (ρ below), exact at d = 0: no clamp, no creep.
+      the boundary and inside. **Guarantee** (continuous time, one constraint): the
+      shaped normal speed is |ṽ·n| <= |v·n| d / (d + w α0), so d decays at most
+      exponentially and {d >= 0} is forward-invariant. **Discrete time, any number
+      of constraints**: an Euler step x⁺ = x + Δt ṽ with Δt below
+      :meth:`max_euler_step` keeps every convex constraint at once (spheres, boxes,
+      cylinders, capsules, half-spaces, workspace bounds, joint limits; the
+      components of a ``Union``; an ``Intersection`` of convex fields), and
+      :meth:`euler_step` takes such steps per sample, checking non-convex fields
+      (``Polygon``, ``NeuralSDF``, ``Negation``, smooth unions) at the step's end.
+      Computed in the compliance form (ρ below), exact at d = 0: no clamp, no creep.
 
     β < 0 (the barrier default, −0.5) *compresses* the tangential directions: the
     tangential eigenvalue 1 + wβ < 1 speeds motion along the surface, which is
@@ -117,13 +122,6 @@ class CASF(ConstraintHandler):
             raise ValueError(f"{name} must be a scalar or have one entry per constraint ({k}), got {t.shape[0]}")
         return t.expand(k).clone()
 
-    @property
-    def euler_step_bound(self) -> float:
-        """h*: Euler steps with Δt·‖v‖ < h* never cross a convex constraint (barrier only; inf for "paper")."""
-        if self.schedule != "barrier":
-            return float("inf")
-        return min(barrier_step_bound(a, k) for a, k in zip(self.alpha.tolist(), self.kappa.tolist()))
-
     def gains(self, x: Tensor, v: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(d, n, ρ, c), batch first: distances (..., K) less the margin, unit normals (..., K, D),
         blocking ρ_k ∈ [0, 1] (..., K) and c (...).
@@ -136,72 +134,144 @@ class CASF(ConstraintHandler):
             check_same_shape(x, v)
         elif self.directional:
             raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
-        xt, vt = _batch_last(x), None if v is None else _batch_last(v)
-        d, n = self.constraints.transposed(xt)
-        rho, c = self._gains_t(d, n, vt)
+        d, n, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
         batch = x.shape[:-1]
         return (
-            (d - self.margin).T.reshape(*batch, -1),
+            d.T.reshape(*batch, -1),
             n.permute(2, 0, 1).reshape(*batch, *n.shape[:2]),
             rho.T.reshape(*batch, -1),
             c.reshape(batch),
         )
 
     def max_euler_step(self, x: Tensor, v: Tensor) -> Tensor:
-        """Per sample, the largest Euler step Δt that provably keeps every convex constraint (barrier schedule).
+        """Per sample, Δt* such that every Euler step x⁺ = x + Δt ṽ with 0 <= Δt < Δt* keeps every convex constraint.
 
-        Δt* = min over approaching constraints (v·n_k < 0) of (d_k + w_k α0_k) / |v·n_k|, from
-        d⁺ >= d − Δt |v·n| d / (d + w α0) > 0 (the shaped normal speed is at most |v·n| d / (d + w α0));
-        w includes the approach gate in directional mode. +inf where nothing approaches, and
-        everywhere for the paper schedule (no guarantee). Shapes (..., D) -> (...).
+        Shapes (..., D) -> (...). With ṽ = M⁻¹ v the velocity actually executed (barrier schedule),
+
+            Δt* = min_k  d_k⁺ / a_k  over the constraints with a_k = −n_k·ṽ > τ,   +inf if there are none.
+
+        Proof: a convex d_k lies above its tangent, d_k(x + Δt ṽ) >= d_k(x) + Δt ∇d_k(x)·ṽ
+        = d_k − Δt a_k, which is > 0 for Δt < d_k / a_k (and >= d_k when a_k <= 0) — whatever
+        the other constraints did to ṽ, so the bound holds for all of them at once. States on
+        or inside a constraint they approach get Δt* = 0 (any step would go deeper); where
+        nothing approaches, +inf. τ = 256 eps ‖v‖ absorbs the rounding of n_k·ṽ on a blocked
+        constraint (exactly 0 in exact arithmetic), so a step may enter by at most Δt τ.
+        Non-convex components enter the minimum too, as a first-order estimate only.
+        The shaping itself keeps the bound away from 0 near a boundary: a blocked
+        constraint's a_k shrinks with d_k. The paper schedule guarantees nothing: +inf.
         """
         check_points(x, self.dim, "x")
         check_same_shape(x, v)
+        check_finite(v, "v")
         if self.schedule != "barrier":
             return torch.full(x.shape[:-1], float("inf"), dtype=x.dtype, device=x.device)
         vt = _batch_last(v)
-        d, n = self.constraints.transposed(_batch_last(x))
-        d = d - self.margin
-        w = self._influence_t(d, n, vt)
-        approach = (-(n * vt).sum(1)).clamp_min(0.0)  # (K, B)
-        room = d.clamp_min(0.0) + w * self.alpha.to(d)[:, None]
-        return (room / approach).amin(0).reshape(x.shape[:-1])
+        ut, d, n = self._shaped_t(_batch_last(x), vt)
+        return _step_bound_t(d, n, ut, vt).reshape(x.shape[:-1])
+
+    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float) -> tuple[Tensor, Tensor]:
+        """One safe Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt, shapes (..., D), (...).
+
+        Barrier schedule: h = min(dt, θ Δt*) with θ = ``STEP_FRACTION`` and Δt* from
+        :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
+        Non-convex components are checked at x⁺: where d_k(x⁺) < d_k − θ d_k⁺ (for d_k > 0:
+        more than the fraction θ of the clearance lost; inside: deeper), h is halved, at most
+        ``MAX_HALVINGS`` times, then 0 (the sample holds its state, which is safe). Each check
+        costs one field evaluation. Paper schedule: the plain step h = dt.
+        """
+        dt = self._step_lengths(x, v, dt).reshape(-1)
+        xt, vt = _batch_last(x), _batch_last(v)
+        ut, d, n = self._shaped_t(xt, vt)
+        if self.schedule == "barrier":
+            h = torch.minimum(dt, STEP_FRACTION * _step_bound_t(d, n, ut, vt))
+            if not self.constraints.all_convex:
+                h = self._check_nonconvex_t(xt, ut, d, h)
+        else:
+            h = dt
+        x_next = xt + h * ut
+        return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
+
+    def _check_nonconvex_t(self, xt: Tensor, ut: Tensor, d: Tensor, h: Tensor) -> Tensor:
+        """Halve h (B) where a non-convex component loses more than θ of its clearance over the step; 0 at the end."""
+        nonconvex = (~self.constraints.convex).to(d)[:, None]  # (K, 1)
+        floor = d - STEP_FRACTION * d.clamp_min(0.0)  # (K, B)
+        for _ in range(MAX_HALVINGS + 1):
+            d_next = self.constraints.transposed(xt + h * ut)[0] - self.margin
+            bad = ((floor - d_next).clamp_min(0.0) * nonconvex).amax(0) > 0  # (B,)
+            if not bool(bad.any()):
+                return h
+            h = torch.where(bad, 0.5 * h, h)
+        return torch.where(bad, torch.zeros_like(h), h)
 
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
         """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
         _, n, rho, c = self.gains(x, v)
         return dense_metric(n, rho, c)
 
-    def _gains_t(self, d: Tensor, n: Tensor, v: Tensor | None) -> tuple[Tensor, Tensor]:
-        """Batch last: d (K, B), n (K, D, B), v (D, B) -> ρ (K, B), c (B)."""
-        if self.margin:
-            d = d - self.margin
+    def _gains_t(self, d: Tensor, n: Tensor, v: Tensor | None, u: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Batch last: d (K, B) less the margin, n (K, D, B), v (D, B) -> ρ (K, B), c (B); u: see :meth:`_influence_t`."""
         alpha, beta = self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (K, 1)
-        w = self._influence_t(d, n, v)
+        w = self._influence_t(d, n, v, u)
         c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
         p, q = normal_stiffness_ratio(d, alpha, self.schedule)
         excess = w * (p - beta * q).clamp_min(0.0)  # w (α − β)⁺ q
         rho = excess / (excess + c * q).clamp_min(torch.finfo(d.dtype).tiny)
         return rho, c
 
-    def _influence_t(self, d: Tensor, n: Tensor, v: Tensor | None) -> Tensor:
-        """w_k (K, B): the Gaussian influence, times the approach gate in directional mode."""
+    def _influence_t(self, d: Tensor, n: Tensor, v: Tensor | None, u: Tensor | None = None) -> Tensor:
+        """w_k (K, B): the Gaussian influence, times the approach gate in directional mode.
+
+        The gate opens for constraints that v approaches and, given a first shaped velocity u,
+        for those that u approaches: g_k = max(g(s_k(v)), g(s_k(u))).
+        """
         w = gaussian_influence(d, self.kappa.to(d)[:, None])
         if self.directional:
-            speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
-            w = w * approach_gate(-(n * v).sum(1) / speed, self.gate_width)
+            gate = _gate_t(n, v, self.gate_width)
+            w = w * (gate if u is None else torch.maximum(gate, _gate_t(n, u, self.gate_width)))
         return w
 
-    def _front_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Batch last: xt, vt (D, B) -> normals (K, D, B), ρ (K, B), c (B)."""
+    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Batch last: xt, vt (D, B) -> distances less the margin (K, B), normals (K, D, B), ρ (K, B), c (B)."""
         d, n = self.constraints.transposed(xt)
+        d = d - self.margin
         rho, c = self._gains_t(d, n, vt)
-        return n, rho, c
+        return d, n, rho, c
+
+    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """Batch last: (d, n, ρ, c) of the metric that shapes vt.
+
+        Directional mode takes two passes: a constraint that v departs from can be approached
+        by M⁻¹ v once another constraint has pushed it aside (at the corner of an acute wedge
+        the push out of one wall points into the other), so the gates open again for every
+        constraint the first answer approaches. Ungated, such a constraint would be met
+        head-on and stop the Euler steps short (the step bound would shrink with its d).
+        """
+        d, n, rho, c = self._front(xt, vt)
+        if self.directional:
+            rho, c = self._gains_t(d, n, vt, self._solve(vt, n, rho, c))
+        return d, n, rho, c
+
+    def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """Batch last: ṽ (D, B) with the distances (K, B) and normals (K, D, B) it was shaped by."""
+        d, n, rho, c = self._metric_t(xt, vt)
+        return self._solve(vt, n, rho, c), d, n
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
-        vt = _batch_last(v)
-        n, rho, c = self._front(_batch_last(x), vt)
-        return self._solve(vt, n, rho, c).T.reshape(x.shape)
+        return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
+
+
+def _gate_t(n: Tensor, v: Tensor, width: float) -> Tensor:
+    """The approach gate g(s_k) (K, B) of velocities v (D, B) against normals n (K, D, B)."""
+    speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
+    return approach_gate(-(n * v).sum(1) / speed, width)
+
+
+def _step_bound_t(d: Tensor, n: Tensor, ut: Tensor, vt: Tensor) -> Tensor:
+    """Δt* (B) = min_k d_k⁺ / a_k over a_k = −n_k·ṽ > τ (+inf if none), τ = ``ROUNDING`` eps ‖v‖; batch last."""
+    approach = -(n * ut).sum(1)  # (K, B)
+    tol = ROUNDING * torch.finfo(vt.dtype).eps * (vt * vt).sum(0).sqrt()  # (B,)
+    ratio = d.clamp_min(0.0) / approach.clamp_min(torch.finfo(vt.dtype).tiny)
+    return torch.where(approach > tol, ratio, torch.full_like(ratio, float("inf"))).amin(0)
 
 
 def _batch_last(x: Tensor) -> Tensor:

@@ -50,17 +50,3 @@ def approach_gate(cos_approach: Tensor, width: float) -> Tensor:
     """
     t = (cos_approach / width).clamp(0.0, 1.0)
     return t * (2.0 - t)
-
-
-def barrier_step_bound(alpha0: float, kappa: float) -> float:
-    """h* = min_{d >= 0} (d + α0 exp(−κ d²)): Euler steps with Δt·‖v‖ < h* keep d > 0 (one convex constraint).
-
-    Closed form α0 when α0 √(2κ/e) <= 1 (the function is then increasing); otherwise the
-    minimum over a fine grid minus the grid's worst-case error.
-    """
-    slope = alpha0 * math.sqrt(2.0 * kappa / math.e)
-    if slope <= 1.0:
-        return alpha0
-    grid = torch.linspace(0.0, 4.0 / math.sqrt(kappa), 20001, dtype=torch.float64)
-    values = grid + alpha0 * torch.exp(-kappa * grid.square())
-    return float(values.min()) - float(grid[1]) * (1.0 + slope)

@@ -1,0 +1,33 @@
+"""The command line: a user's mistake is one line `casf: error: ...` and exit status 2, never a traceback."""
+
+import pytest
+
+from casf.cli import main
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "barrier", "--scenes", "nope"], "unknown barrier scene 'nope'"),
+    (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "Nope"),
+    (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
+    (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
+])
+def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("casf: error: ") and message in err[0], err
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):
+    import json
+
+    main(["bench", "barrier", "--scenes", "wedge", "--rollouts", "20", "--steps", "20", "--speeds", "10",
+          "--no-progress", "--json", str(tmp_path / "b.json")])
+    out = capsys.readouterr().out
+    assert "| wedge | barrier | 10 |" in out
+    report = json.loads((tmp_path / "b.json").read_text())
+    assert report["command"].startswith("casf bench barrier --scenes wedge")
+    assert {r["mode"] for r in report["rows"]} == {"barrier", "directional"} and all(r["min_clearance"] >= -1e-12 for r in report["rows"])
