@@ -1,5 +1,6 @@
 # Two commands do all the set-up on a fresh machine: `make demo` and `make test`.
-# Both create .venv when missing (torch 2.13.0 first, so pip keeps the local CPU build).
+# Both create .venv when missing (torch 2.13.0 first, so pip keeps the local CPU build;
+# robosuite last and without its dependencies: casf reads its robot model files only).
 
 PYTHON ?= python3
 VENV ?= .venv
@@ -7,14 +8,17 @@ PY := $(VENV)/bin/python
 SHARED ?= ../shared
 PUSHT_ZARR ?= $(SHARED)/data/pusht/pusht_cchi_v7_replay.zarr
 TORCH_VERSION ?= 2.13.0
+ROBOSUITE_VERSION ?= 1.5.2
 STAMP := $(VENV)/.casf-installed
 
 .PHONY: demo test bench-speed clean
 
+# robosuite provides the robot models (Panda, UR5e MJCF + meshes) only: --no-deps keeps its numpy<2 pin (via mink) out.
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q torch==$(TORCH_VERSION)
-	$(PY) -m pip install -q -e '.[bench,sdf,dev]'
+	$(PY) -m pip install -q -e '.[bench,sdf,arm,dev]'
+	$(PY) -m pip install -q --no-deps robosuite==$(ROBOSUITE_VERSION)
 	touch $(STAMP)
 
 demo: $(STAMP)

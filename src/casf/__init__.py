@@ -6,7 +6,9 @@ The public API, re-exported here and kept stable:
   :class:`HalfSpace`, :class:`InsideBox`, :class:`JointLimits`, :class:`Union`,
   :class:`Intersection`, :class:`Negation`, :class:`Polygon` (2-D), :class:`NeuralSDF` (learned);
 - constraint handlers, each called as ``handler(x, v)``: :class:`CASF`,
-  :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`.
+  :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`;
+- robots in configuration space: :class:`Robot` (kinematics, body points, joint limits) and
+  :class:`PullbackCASF` (whole-body CASF over joint velocities).
 """
 
 from casf.baselines import CBFQP, HardProjection
@@ -26,7 +28,8 @@ from casf.fields import (
     Union,
 )
 from casf.handler import ConstraintHandler, NoShaping
-from casf.shaping import CASF
+from casf.robots import Robot
+from casf.shaping import CASF, PullbackCASF
 
 __version__ = "0.1.0"
 
@@ -47,6 +50,8 @@ __all__ = [
     "NeuralSDF",
     "NoShaping",
     "Polygon",
+    "PullbackCASF",
+    "Robot",
     "Sphere",
     "Union",
 ]

@@ -21,12 +21,16 @@ class ConstraintHandler(nn.Module):
     """Base class: validates inputs, then calls ``_shape(x, v)``.
 
     Args:
-        fields: one distance field or a list of them (None for handlers that need none).
+        fields: one distance field or a list of them (None for handlers that need none), or an
+            already built constraint set (an ``nn.Module`` with ``rows_t``, e.g. a robot's).
     """
 
-    def __init__(self, fields: DistanceField | Sequence[DistanceField] | None = None):
+    def __init__(self, fields: DistanceField | Sequence[DistanceField] | nn.Module | None = None):
         super().__init__()
-        self.constraints = FieldStack(fields) if fields is not None else None
+        if fields is None or (isinstance(fields, nn.Module) and hasattr(fields, "rows_t")):
+            self.constraints = fields
+        else:
+            self.constraints = FieldStack(fields)
 
     @property
     def dim(self) -> int | None:

@@ -6,9 +6,13 @@
     casf              CASF, the paper's schedule (constant α, β)
     casf-barrier      CASF, barrier schedule α = α0/d (forward-invariant)
     casf-directional  CASF, barrier schedule, gated by the approach direction
+    ee-casf           (robots only) the barrier CASF on the end-effector point alone: the task-space filter
 
 Every method is built from the same fields with :func:`make_handler`; keyword
-overrides go to the handler's constructor.
+overrides go to the handler's constructor. Given a ``robot``, the same names act in
+joint space: the fields are workspace obstacles seen by every body point (pulled back,
+:class:`casf.PullbackCASF`), fused with the robot's joint limits; ``projection`` and
+``cbf`` get one row per body point and obstacle plus the joint limits.
 """
 
 from __future__ import annotations
@@ -21,10 +25,13 @@ from casf.handler import ConstraintHandler, NoShaping
 from casf.shaping import CASF
 
 METHODS = ("none", "projection", "cbf", "casf", "casf-barrier", "casf-directional")
+ROBOT_METHODS = ("none", "ee-casf", "projection", "cbf", "casf", "casf-barrier", "casf-directional")
 
 
-def make_handler(name: str, fields: DistanceField | Sequence[DistanceField], **overrides) -> ConstraintHandler:
-    """The handler called ``name`` (one of :data:`METHODS`) over ``fields``."""
+def make_handler(name: str, fields: DistanceField | Sequence[DistanceField], robot=None, **overrides) -> ConstraintHandler:
+    """The handler called ``name`` (one of :data:`METHODS`; with a robot, :data:`ROBOT_METHODS`) over ``fields``."""
+    if robot is not None:
+        return _robot_handler(name, fields, robot, **overrides)
     if name == "none":
         return NoShaping()
     if name == "projection":
@@ -38,6 +45,23 @@ def make_handler(name: str, fields: DistanceField | Sequence[DistanceField], **o
     if name == "casf-directional":
         return CASF(fields, schedule="barrier", directional=True, **overrides)
     raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
+
+
+def _robot_handler(name: str, fields, robot, **overrides) -> ConstraintHandler:
+    from casf.robots.constraints import RobotConstraints
+    from casf.shaping import PullbackCASF
+
+    if name == "none":
+        return NoShaping()
+    if name in ("projection", "cbf"):
+        every_pair = RobotConstraints(robot, fields, nearest=10**9)  # one row per body point and obstacle
+        return HardProjection(every_pair, **overrides) if name == "projection" else CBFQP(every_pair, **overrides)
+    schedules = {"casf": ("paper", False, "body"), "casf-barrier": ("barrier", False, "body"),
+                 "casf-directional": ("barrier", True, "body"), "ee-casf": ("barrier", False, "ee")}
+    if name not in schedules:
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(ROBOT_METHODS)}")
+    schedule, directional, points = schedules[name]
+    return PullbackCASF(robot, fields, schedule=schedule, directional=directional, points=points, **overrides)
 
 
 def parse_methods(text: str | Sequence[str] | None) -> list[str]:

@@ -2,7 +2,8 @@
 
 Both solve u* = argmin ½‖u − v‖² s.t. n_k·u >= b_k over their active constraints
 (:func:`solve_halfspace_qp`); they differ only in which constraints are active
-and in the bound b_k. Where the rows contradict each other the slack-relaxed
+and in the bound b_k. Rows with a rate (pulled back from a robot's body points,
+ḋ = rate · n·u) enter with their distance divided by the rate. Where the rows contradict each other the slack-relaxed
 optimum is returned instead (never an exception), and the slack of the last call
 is kept in ``last_slack`` (..., K) — zero where every row holds — with a running
 count of relaxed samples in ``relaxed_samples`` (reset with :meth:`reset_stats`).
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import torch
 from torch import Tensor
 
 from casf.baselines.halfspace_qp import SLACK_WEIGHT, check_solver, constraint_slack, solve_halfspace_qp
@@ -40,7 +42,10 @@ class _HalfSpaceFilter(ConstraintHandler):
         raise NotImplementedError
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
-        d, n = self.constraints(x)
+        rows = self.constraints.rows_t(x.reshape(-1, x.shape[-1]).T.contiguous())
+        d = rows.d if rows.rate is None else rows.d / rows.rate.clamp_min(torch.finfo(x.dtype).tiny)  # rate·n·u vs d
+        batch = x.shape[:-1]
+        d, n = d.T.reshape(*batch, -1), rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2])
         bounds, active = self._bounds(d)
         u = solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path, self.slack_weight)
         self.last_slack = constraint_slack(u, n, bounds, active)

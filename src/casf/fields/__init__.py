@@ -1,6 +1,6 @@
 """Differentiable signed distance fields: positive where feasible, negative in violation."""
 
-from casf.fields.base import DistanceField
+from casf.fields.base import ConstraintRows, DistanceField
 from casf.fields.bounds import InsideBox, JointLimits
 from casf.fields.compose import FieldStack, Intersection, Negation, Union, as_field_list
 from casf.fields.neural import NeuralSDF
@@ -8,6 +8,7 @@ from casf.fields.polygon import Polygon
 from casf.fields.primitives import Box, Capsule, Cylinder, HalfSpace, Primitive, Sphere, box_distance
 
 __all__ = [
+    "ConstraintRows",
     "Box",
     "Capsule",
     "Cylinder",

@@ -10,10 +10,33 @@ own through :meth:`DistanceField.components`.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import torch
 from torch import Tensor, nn
 
 from casf.checks import check_points
+
+
+class ConstraintRows(NamedTuple):
+    """Constraints as the shapers see them, batch last: R rows over B samples in a D-dimensional space.
+
+    - ``d`` (R, B): distances, positive where feasible;
+    - ``n`` (R, D, B): unit normals, the direction of ∇d;
+    - ``rate`` (R, B) or None (= 1): ‖∇d‖, so that ḋ = rate · n·ẋ (pulled-back rows);
+    - ``curvature`` (R, B) or None (= 0): c with d(x + h u) >= d + h ∇d·u − c h² ‖u‖₁² along any step;
+    - ``checked`` (C, B) or None: the distances that must be re-evaluated at the end of a step
+      (non-convex components; every body point of a robot), by the set's ``checked_t``;
+    - ``far`` (2, B) or None: a distance and a speed-per-‖u‖₁ bound covering constraints that are not
+      rows (a robot's pairs beyond its nearest): h <= θ d / (L ‖u‖₁ + L ‖u‖₁² h) keeps them.
+    """
+
+    d: Tensor
+    n: Tensor
+    rate: Tensor | None = None
+    curvature: Tensor | None = None
+    checked: Tensor | None = None
+    far: Tensor | None = None
 
 
 class DistanceField(nn.Module):

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from casf.fields.base import DistanceField, nearest_component
+from casf.fields.base import ConstraintRows, DistanceField, nearest_component
 from casf.fields.primitives import HalfSpace, Primitive, concatenate
 
 
@@ -58,6 +58,15 @@ class FieldStack(nn.Module):
     def transposed(self, xt: Tensor) -> tuple[Tensor, Tensor]:
         """Batch last: xt (D, B) -> distances (K, B), unit normals (K, D, B)."""
         return self._stack([f._components_t(xt) for f in self.fields], axis=0)
+
+    def rows_t(self, xt: Tensor) -> ConstraintRows:
+        """Every component a row (rate 1, no curvature term); the non-convex ones are checked after each step."""
+        d, n = self.transposed(xt)
+        return ConstraintRows(d, n, checked=None if self.all_convex else d[~self.convex])
+
+    def checked_t(self, xt: Tensor) -> Tensor:
+        """The distances of the non-convex components at xt (D, B) -> (C, B)."""
+        return self.transposed(xt)[0][~self.convex]
 
     def _stack(self, parts: list[tuple[Tensor, Tensor]], axis: int) -> tuple[Tensor, Tensor]:
         """Concatenate components along ``axis`` of d (the component axis); normalise non-unit gradients."""

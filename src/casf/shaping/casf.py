@@ -8,15 +8,15 @@ import torch
 from torch import Tensor
 
 from casf.checks import as_parameter, check_finite, check_points, check_same_shape, require_positive
-from casf.fields import DistanceField
+from casf.fields import ConstraintRows, DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
+from casf.shaping.steps import step_bound
 
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
 MAX_HALVINGS = 30  # step halvings against a non-convex field before the sample holds (2⁻³⁰ ≈ 1e-9)
-ROUNDING = 256  # τ / (eps ‖v‖): approach speeds below it are rounding, not motion
 
 
 class CASF(ConstraintHandler):
@@ -53,8 +53,14 @@ class CASF(ConstraintHandler):
     (:func:`approach_gate`): velocities moving away from or along a constraint
     are returned unchanged by it; the barrier guarantee still holds.
 
+    The constraints come as rows (:class:`casf.fields.ConstraintRows`): from distance fields
+    here (every component a row), or pulled back from a robot's body points
+    (:class:`casf.PullbackCASF`), where a row also carries its rate ‖∇d‖ — the normal
+    stiffness is then α ‖∇d‖², the pullback J_iᵀ α n nᵀ J_i — and a curvature term.
+
     Args:
-        fields: one distance field or a list; every component is a constraint.
+        fields: one distance field or a list; every component is a constraint. (Or a
+            constraint set with ``rows_t``, as :class:`casf.PullbackCASF` passes.)
         kappa: influence sharpness κ (1/length²), scalar or one per constraint.
         alpha: α (paper) or α0 (barrier); None takes the schedule's default.
         beta: tangential stiffness β > −1; None takes the schedule's default.
@@ -126,7 +132,7 @@ class CASF(ConstraintHandler):
         """(d, n, ρ, c), batch first: distances (..., K) less the margin, unit normals (..., K, D),
         blocking ρ_k ∈ [0, 1] (..., K) and c (...).
 
-        ρ_k = g_k / (1 + g_k), g_k = w_k (α_k − β_k)⁺ / c; ρ = 1 means motion along −n_k is stopped.
+        ρ_k = g_k / (1 + g_k), g_k = w_k (α_k rate_k² − β_k)⁺ / c; ρ = 1 means motion along −n_k is stopped.
         ``v`` is required in directional mode.
         """
         check_points(x, self.dim, "x")
@@ -134,11 +140,11 @@ class CASF(ConstraintHandler):
             check_same_shape(x, v)
         elif self.directional:
             raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
-        d, n, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
+        rows, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
         batch = x.shape[:-1]
         return (
-            d.T.reshape(*batch, -1),
-            n.permute(2, 0, 1).reshape(*batch, *n.shape[:2]),
+            rows.d.T.reshape(*batch, -1),
+            rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2]),
             rho.T.reshape(*batch, -1),
             c.reshape(batch),
         )
@@ -156,9 +162,10 @@ class CASF(ConstraintHandler):
         or inside a constraint they approach get Δt* = 0 (any step would go deeper); where
         nothing approaches, +inf. τ = 256 eps ‖v‖ absorbs the rounding of n_k·ṽ on a blocked
         constraint (exactly 0 in exact arithmetic), so a step may enter by at most Δt τ.
-        Non-convex components enter the minimum too, as a first-order estimate only.
-        The shaping itself keeps the bound away from 0 near a boundary: a blocked
-        constraint's a_k shrinks with d_k. The paper schedule guarantees nothing: +inf.
+        Rows with a curvature term (a robot's body points) take the quadratic bound of
+        :mod:`casf.shaping.steps` instead. Non-convex components enter the minimum as a
+        first-order estimate only. The shaping keeps the bound away from 0 near a boundary:
+        a blocked constraint's a_k shrinks with d_k. The paper schedule guarantees nothing: +inf.
         """
         check_points(x, self.dim, "x")
         check_same_shape(x, v)
@@ -166,41 +173,43 @@ class CASF(ConstraintHandler):
         if self.schedule != "barrier":
             return torch.full(x.shape[:-1], float("inf"), dtype=x.dtype, device=x.device)
         vt = _batch_last(v)
-        ut, d, n = self._shaped_t(_batch_last(x), vt)
-        return _step_bound_t(d, n, ut, vt).reshape(x.shape[:-1])
+        ut, rows = self._shaped_t(_batch_last(x), vt)
+        return step_bound(rows, ut, vt, 1.0).reshape(x.shape[:-1])
 
     def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float) -> tuple[Tensor, Tensor]:
         """One safe Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt, shapes (..., D), (...).
 
-        Barrier schedule: h = min(dt, θ Δt*) with θ = ``STEP_FRACTION`` and Δt* from
-        :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
-        Non-convex components are checked at x⁺: where d_k(x⁺) < d_k − θ d_k⁺ (for d_k > 0:
-        more than the fraction θ of the clearance lost; inside: deeper), h is halved, at most
-        ``MAX_HALVINGS`` times, then 0 (the sample holds its state, which is safe). Each check
-        costs one field evaluation. Paper schedule: the plain step h = dt.
+        Barrier schedule: h = min(dt, θ Δt*) with θ = ``STEP_FRACTION`` and Δt* the first-order
+        bound of :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
+        Checked rows (non-convex components; a robot's body points) are re-evaluated at x⁺: where
+        one ends below d − θ d⁺ (for d > 0: more than the fraction θ of its clearance lost;
+        inside: deeper), h falls back to the curvature bound where the rows have one (provable),
+        else is halved, at most ``MAX_HALVINGS`` times, then 0 (the sample holds its state,
+        which is safe). Each check costs one evaluation of the checked distances. Paper
+        schedule: the plain step h = dt.
         """
         dt = self._step_lengths(x, v, dt).reshape(-1)
         xt, vt = _batch_last(x), _batch_last(v)
-        ut, d, n = self._shaped_t(xt, vt)
+        ut, rows = self._shaped_t(xt, vt)
+        h = dt
         if self.schedule == "barrier":
-            h = torch.minimum(dt, STEP_FRACTION * _step_bound_t(d, n, ut, vt))
-            if not self.constraints.all_convex:
-                h = self._check_nonconvex_t(xt, ut, d, h)
-        else:
-            h = dt
-        x_next = xt + h * ut
-        return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
+            h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
+            if rows.checked is not None:
+                h = self._check_step_t(xt, ut, vt, rows, h)
+        return (xt + h * ut).T.reshape(x.shape), h.reshape(x.shape[:-1])
 
-    def _check_nonconvex_t(self, xt: Tensor, ut: Tensor, d: Tensor, h: Tensor) -> Tensor:
-        """Halve h (B) where a non-convex component loses more than θ of its clearance over the step; 0 at the end."""
-        nonconvex = (~self.constraints.convex).to(d)[:, None]  # (K, 1)
-        floor = d - STEP_FRACTION * d.clamp_min(0.0)  # (K, B)
-        for _ in range(MAX_HALVINGS + 1):
-            d_next = self.constraints.transposed(xt + h * ut)[0] - self.margin
-            bad = ((floor - d_next).clamp_min(0.0) * nonconvex).amax(0) > 0  # (B,)
+    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor) -> Tensor:
+        """Shorten h (B) where a checked distance loses more than θ of its clearance over the step; 0 at the end."""
+        floor = rows.checked - STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
+        for attempt in range(MAX_HALVINGS + 1):
+            d_next = self.constraints.checked_t(xt + h * ut) - self.margin
+            bad = (d_next < floor).any(0)  # (B,)
             if not bool(bad.any()):
                 return h
-            h = torch.where(bad, 0.5 * h, h)
+            if attempt == 0 and rows.curvature is not None:
+                h = torch.where(bad, torch.minimum(h, step_bound(rows, ut, vt, STEP_FRACTION)), h)
+            else:
+                h = torch.where(bad, 0.5 * h, h)
         return torch.where(bad, torch.zeros_like(h), h)
 
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
@@ -208,13 +217,16 @@ class CASF(ConstraintHandler):
         _, n, rho, c = self.gains(x, v)
         return dense_metric(n, rho, c)
 
-    def _gains_t(self, d: Tensor, n: Tensor, v: Tensor | None, u: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Batch last: d (K, B) less the margin, n (K, D, B), v (D, B) -> ρ (K, B), c (B); u: see :meth:`_influence_t`."""
-        alpha, beta = self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (K, 1)
-        w = self._influence_t(d, n, v, u)
+    def _gains_t(self, rows: ConstraintRows, v: Tensor | None, u: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Batch last: rows (d less the margin) and v (D, B) -> ρ (R, B), c (B); u: see :meth:`_influence_t`."""
+        d = rows.d
+        alpha, beta = self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (R, 1)
+        w = self._influence_t(d, rows.n, v, u)
         c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
         p, q = normal_stiffness_ratio(d, alpha, self.schedule)
-        excess = w * (p - beta * q).clamp_min(0.0)  # w (α − β)⁺ q
+        if rows.rate is not None:  # pulled back: J_iᵀ α n nᵀ J_i = α ‖J_iᵀ n‖² m mᵀ
+            p = p * rows.rate.square()
+        excess = w * (p - beta * q).clamp_min(0.0)  # w (α rate² − β)⁺ q
         rho = excess / (excess + c * q).clamp_min(torch.finfo(d.dtype).tiny)
         return rho, c
 
@@ -230,15 +242,14 @@ class CASF(ConstraintHandler):
             w = w * (gate if u is None else torch.maximum(gate, _gate_t(n, u, self.gate_width)))
         return w
 
-    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Batch last: xt, vt (D, B) -> distances less the margin (K, B), normals (K, D, B), ρ (K, B), c (B)."""
-        d, n = self.constraints.transposed(xt)
-        d = d - self.margin
-        rho, c = self._gains_t(d, n, vt)
-        return d, n, rho, c
+    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, Tensor, Tensor]:
+        """Batch last: xt, vt (D, B) -> the rows (distances less the margin), ρ (R, B), c (B)."""
+        rows = _less_margin(self.constraints.rows_t(xt), self.margin)
+        rho, c = self._gains_t(rows, vt)
+        return rows, rho, c
 
-    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        """Batch last: (d, n, ρ, c) of the metric that shapes vt.
+    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, Tensor, Tensor]:
+        """Batch last: (rows, ρ, c) of the metric that shapes vt.
 
         Directional mode takes two passes: a constraint that v departs from can be approached
         by M⁻¹ v once another constraint has pushed it aside (at the corner of an acute wedge
@@ -246,32 +257,33 @@ class CASF(ConstraintHandler):
         constraint the first answer approaches. Ungated, such a constraint would be met
         head-on and stop the Euler steps short (the step bound would shrink with its d).
         """
-        d, n, rho, c = self._front(xt, vt)
+        rows, rho, c = self._front(xt, vt)
         if self.directional:
-            rho, c = self._gains_t(d, n, vt, self._solve(vt, n, rho, c))
-        return d, n, rho, c
+            rho, c = self._gains_t(rows, vt, self._solve(vt, rows.n, rho, c))
+        return rows, rho, c
 
-    def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """Batch last: ṽ (D, B) with the distances (K, B) and normals (K, D, B) it was shaped by."""
-        d, n, rho, c = self._metric_t(xt, vt)
-        return self._solve(vt, n, rho, c), d, n
+    def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
+        """Batch last: ṽ (D, B) and the rows it was shaped by."""
+        rows, rho, c = self._metric_t(xt, vt)
+        return self._solve(vt, rows.n, rho, c), rows
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
+
+
+def _less_margin(rows: ConstraintRows, margin: float) -> ConstraintRows:
+    """The rows with every distance (rows, checked, far) reduced by the margin."""
+    if not margin:
+        return rows
+    far = None if rows.far is None else torch.stack([rows.far[0] - margin, rows.far[1]])
+    checked = None if rows.checked is None else rows.checked - margin
+    return rows._replace(d=rows.d - margin, checked=checked, far=far)
 
 
 def _gate_t(n: Tensor, v: Tensor, width: float) -> Tensor:
     """The approach gate g(s_k) (K, B) of velocities v (D, B) against normals n (K, D, B)."""
     speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
     return approach_gate(-(n * v).sum(1) / speed, width)
-
-
-def _step_bound_t(d: Tensor, n: Tensor, ut: Tensor, vt: Tensor) -> Tensor:
-    """Δt* (B) = min_k d_k⁺ / a_k over a_k = −n_k·ṽ > τ (+inf if none), τ = ``ROUNDING`` eps ‖v‖; batch last."""
-    approach = -(n * ut).sum(1)  # (K, B)
-    tol = ROUNDING * torch.finfo(vt.dtype).eps * (vt * vt).sum(0).sqrt()  # (B,)
-    ratio = d.clamp_min(0.0) / approach.clamp_min(torch.finfo(vt.dtype).tiny)
-    return torch.where(approach > tol, ratio, torch.full_like(ratio, float("inf"))).amin(0)
 
 
 def _batch_last(x: Tensor) -> Tensor:

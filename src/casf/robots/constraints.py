@@ -1,0 +1,141 @@
+"""Workspace obstacles and joint limits as constraint rows in configuration space.
+
+Every body point x_i(q) and workspace constraint k give a distance d_ik = d_k(x_i) − r_i
+(r_i the covering radius of the point's link, so that point clearance implies surface
+clearance) with configuration-space gradient
+
+    g_ik = J_iᵀ n_ik,    ḋ_ik = g_ikᵀ q̇,    a row with normal m_ik = g_ik / ‖g_ik‖ and rate ‖g_ik‖.
+
+For a revolute joint j moving the point, g_ik[j] = n_ik · (a_j × (x_i − o_j)), so the
+rows need no full Jacobian: only the ``nearest`` pairs per sample (smallest d_ik) become
+rows; the others enter the step bound through one "far" term (their smallest distance,
+and the speed bound |ẋ_i| <= L_i ‖q̇‖₁, L_i the point's lever). Joint limits are 2Q more
+rows (rate 1, no curvature), always present.
+
+The curvature term: along q + s u, |d²x_i/ds²| <= 2 L_i ‖u‖₁² (revolute chains), so a
+step of length h moves x_i within L_i ‖u‖₁² h² of its first-order prediction, and a convex
+obstacle's distance then obeys d(x_i(q + h u)) >= d_ik − a h − L_i ‖u‖₁² h².
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor, nn
+
+from casf.fields import ConstraintRows, DistanceField, FieldStack
+from casf.fields.base import unit_or_fallback
+from casf.robots.kinematics import point_positions
+from casf.robots.robot import Robot
+
+POINT_SETS = ("body", "ee")
+
+
+class RobotConstraints(nn.Module):
+    """The constraint set of a robot among workspace fields: rows over q for the shapers and the baselines.
+
+    Args:
+        robot: the kinematic model.
+        fields: workspace distance fields (3-D, world metres); None or [] for joint limits only.
+        points: ``"body"`` (every link's points) or ``"ee"`` (the end-effector point alone).
+        inflate: subtract each link's covering radius from its points' distances (default True).
+        nearest: how many (point, constraint) pairs per sample become rows.
+        limits: include the joint limits.
+    """
+
+    def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, *, points: str = "body",
+                 inflate: bool = True, nearest: int = 48, limits: bool = True):
+        super().__init__()
+        if points not in POINT_SETS:
+            raise ValueError(f"points must be one of {POINT_SETS}, got {points!r}")
+        if nearest < 1:
+            raise ValueError(f"nearest must be >= 1, got {nearest}")
+        self.robot = robot
+        self.dim = robot.dof
+        has_fields = fields is not None and not (isinstance(fields, Sequence) and len(fields) == 0)
+        self.workspace = FieldStack(fields) if has_fields else None
+        if self.workspace is not None and self.workspace.dim != 3:
+            raise ValueError(f"workspace fields must be 3-D (world metres), got dimension {self.workspace.dim}")
+        if points == "body":
+            local, link, moves, lever = robot.point_local, robot.point_link, robot.point_moves, robot.point_lever
+            offset = robot.covering_radius[link] if inflate else torch.zeros_like(lever)
+        else:
+            local, link, moves, lever = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([robot.ee_index]), robot.ee_moves[None], robot.ee_lever
+            offset = torch.zeros(1, dtype=torch.float64)
+        self.register_buffer("local", local.clone())
+        self.register_buffer("link", link.clone())
+        self.register_buffer("moves", moves.clone())
+        self.register_buffer("lever", lever.clone())
+        self.register_buffer("offset", offset.clone())
+        self.points = points
+        k = 0 if self.workspace is None else self.workspace.num_components
+        self.pairs = local.shape[0] * k
+        self.num_pairs_rows = min(nearest, self.pairs)
+        self.limits = robot.joint_limits if limits else None
+        self.num_components = self.num_pairs_rows + (2 * robot.dof if limits else 0)
+        if self.num_components == 0:
+            raise ValueError("no constraints: give workspace fields or keep the joint limits")
+
+    # ---- what the shapers call (batch last) ----
+    def rows_t(self, qt: Tensor) -> ConstraintRows:
+        """qt (Q, B) -> rows: the nearest pairs, then the joint limits (d (R, B), n (R, Q, B), rate, curvature, checked, far)."""
+        q = qt.T
+        parts_d, parts_n, parts_rate, parts_curv = [], [], [], []
+        checked = far = None
+        if self.workspace is not None:
+            rot, origin, axes, anchors = self.robot.frames(q)
+            x = point_positions(rot, origin, self.local.to(q), self.link)  # (B, P, 3)
+            d_all, n_all = self._pair_distances(x)  # (B, P·K), (B, P·K, 3)
+            checked = d_all.T
+            m = self.num_pairs_rows
+            d_sel, idx = torch.topk(d_all, m, dim=-1, largest=False)  # (B, M)
+            k = self.workspace.num_components
+            point = idx // k
+            x_sel = torch.gather(x, 1, point.unsqueeze(-1).expand(-1, -1, 3))  # (B, M, 3)
+            n_sel = torch.gather(n_all, 1, idx.unsqueeze(-1).expand(-1, -1, 3))  # (B, M, 3)
+            g = self._gradients(x_sel, n_sel, axes, anchors, self.moves.to(q)[point])  # (B, M, Q)
+            normal, rate = unit_or_fallback(g)
+            parts_d.append(d_sel.T)
+            parts_n.append(normal.permute(1, 2, 0))
+            parts_rate.append(rate.T)
+            parts_curv.append(self.lever.to(q)[point].T)
+            if self.pairs > m:
+                d_far = torch.topk(d_all, m + 1, dim=-1, largest=False).values[:, -1]
+                far = torch.stack([d_far, torch.full_like(d_far, float(self.lever.max()))])
+        if self.limits is not None:
+            d_l, n_l = self.limits._components_t(qt)
+            parts_d.append(d_l)
+            parts_n.append(n_l)
+            parts_rate.append(torch.ones_like(d_l))
+            parts_curv.append(torch.zeros_like(d_l))
+        return ConstraintRows(torch.cat(parts_d), torch.cat(parts_n), torch.cat(parts_rate), torch.cat(parts_curv),
+                              checked=checked, far=far)
+
+    def checked_t(self, qt: Tensor) -> Tensor:
+        """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check."""
+        q = qt.T
+        rot, origin, _, _ = self.robot.frames(q)
+        return self._pair_distances(point_positions(rot, origin, self.local.to(q), self.link))[0].T
+
+    def _pair_distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Points (B, P, 3) -> every pair's inflated distance (B, P·K) and workspace normal (B, P·K, 3)."""
+        b, p, _ = x.shape
+        d, n = self.workspace.transposed(x.reshape(-1, 3).T.contiguous())  # (K, B·P), (K, 3, B·P)
+        k = d.shape[0]
+        d = d.T.reshape(b, p, k) - self.offset.to(x)[:, None]
+        n = n.permute(2, 0, 1).reshape(b, p, k, 3)
+        return d.reshape(b, p * k), n.reshape(b, p * k, 3)
+
+    def _gradients(self, x: Tensor, n: Tensor, axes: Tensor, anchors: Tensor, moves: Tensor) -> Tensor:
+        """g = J_iᵀ n (B, M, Q): per joint, n · (a_j × (x − o_j)) for hinges, n · a_j for slides."""
+        lever = x.unsqueeze(2) - anchors.unsqueeze(1)  # (B, M, Q, 3)
+        a = axes.unsqueeze(1)  # (B, 1, Q, 3)
+        nx, ny, nz = (c.unsqueeze(-1) for c in n.unbind(-1))  # (B, M, 1)
+        lx, ly, lz = lever.unbind(-1)
+        ax, ay, az = a.unbind(-1)
+        g = nx * (ay * lz - az * ly) + ny * (az * lx - ax * lz) + nz * (ax * ly - ay * lx)
+        if not self.robot.all_hinge:
+            hinge = self.robot.hinge.to(x)
+            g = hinge * g + (1.0 - hinge) * (nx * ax + ny * ay + nz * az)
+        return g * moves

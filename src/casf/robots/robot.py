@@ -1,0 +1,162 @@
+"""A robot arm in configuration space: joint limits, points on every link, their positions and Jacobians.
+
+    robot = Robot.load("panda")            # "panda", "ur5e", or an MJCF / URDF file
+    x = robot.body_points(q)               # (..., Q) -> (..., P, 3), world metres
+    J = robot.body_jacobians(q)            # (..., Q) -> (..., P, 3, Q)
+
+Kinematics run in torch (batched, any float dtype and device) or, for at most
+``SMALL_BATCH`` configurations on the CPU, through MuJoCo's ``mj_kinematics`` (C),
+which avoids torch's per-operation cost; the two agree to 1e-10 (tests).
+Self-collision is out of scope: the points serve workspace obstacles.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from casf.checks import check_points
+from casf.fields import JointLimits
+from casf.robots.body_points import sample_body_points
+from casf.robots.kinematics import TreeKinematics, mujoco_frames, points_and_jacobians
+from casf.robots.model import HINGE, HOME, kinematic_tree, load_mujoco, model_path
+
+SMALL_BATCH = 4
+UNLIMITED = 1e6  # rad (or m): the "limit" of a joint the model leaves unlimited
+
+
+class Robot(nn.Module):
+    """Kinematics, body points and joint limits of a robot model.
+
+    Args:
+        path: the model file (MJCF or URDF), loaded with MuJoCo.
+        points_per_link: N, points per moving link with collision geoms (the paper's 15).
+        ee_body: the end-effector body (default "right_hand" if the model has one, else its last body).
+        home: the default configuration (default: the built-in robot's home, else mid-range).
+        seed: the seed of the point sampling.
+    """
+
+    def __init__(self, path: str | Path, points_per_link: int = 15, ee_body: str | None = None, home=None,
+                 seed: int = 0, name: str | None = None):
+        super().__init__()
+        self.model_path = Path(path)
+        self.name = name or self.model_path.stem
+        self._mj_model = load_mujoco(self.model_path)
+        tree = kinematic_tree(self._mj_model)
+        self.joint_names = tree.joint_names
+        self.dof = len(tree.joint_names)
+        self.body_names = tree.names
+        self.kinematics = TreeKinematics(tree)
+        lower = np.where(np.isfinite(tree.lower), tree.lower, -UNLIMITED)
+        upper = np.where(np.isfinite(tree.upper), tree.upper, UNLIMITED)
+        self.joint_limits = JointLimits(lower, upper)
+        self.register_buffer("home", torch.as_tensor(np.asarray(home if home is not None else 0.5 * (lower + upper)), dtype=torch.float64))
+        if self.home.shape != (self.dof,):
+            raise ValueError(f"home must have {self.dof} entries (one per joint), got shape {tuple(self.home.shape)}")
+        moved = [b for b in range(1, len(tree.names)) if tree.ancestors[b].any()]
+        points = sample_body_points(self._mj_model, moved, points_per_link, seed)
+        self.points_per_link = points_per_link
+        self.register_buffer("point_local", torch.as_tensor(points.local))  # (P, 3) in link frames
+        self.register_buffer("point_link", torch.as_tensor(points.link))  # (P,) body index
+        self.register_buffer("covering_radius", torch.as_tensor(points.covering_radius))  # (NB,) per body
+        self.register_buffer("point_moves", torch.as_tensor(tree.ancestors[points.link]))  # (P, Q)
+        self.register_buffer("hinge", torch.as_tensor((tree.joint_kind == HINGE).astype(np.float64)))  # (Q,)
+        self.all_hinge = bool((tree.joint_kind == HINGE).all())
+        ee = ee_body or ("right_hand" if "right_hand" in tree.names else tree.names[-1])
+        if ee not in tree.names:
+            raise ValueError(f"ee_body {ee!r} is not a body of {self.model_path.name}; bodies: {tree.names}")
+        self.ee_index = tree.names.index(ee)
+        self.register_buffer("ee_moves", torch.as_tensor(tree.ancestors[self.ee_index]))
+        self.register_buffer("point_lever", torch.as_tensor(self._levers(self.point_local, self.point_link, self.point_moves)))
+        self.register_buffer("ee_lever", torch.as_tensor(self._levers(torch.zeros(1, 3, dtype=torch.float64),
+                                                                      torch.tensor([self.ee_index]), self.ee_moves[None])))
+        self._joints = np.argsort(self._mj_model.jnt_qposadr)  # joint ids in the order of q
+        self._mj_data = None
+
+    @classmethod
+    def load(cls, name_or_path: str | Path, **kwargs) -> Robot:
+        """A built-in robot ("panda", "ur5e") or any MJCF / URDF file."""
+        name = str(name_or_path)
+        kwargs.setdefault("home", HOME.get(name))
+        return cls(model_path(name_or_path), name=name if name in HOME else None, **kwargs)
+
+    @property
+    def num_points(self) -> int:
+        return self.point_local.shape[0]
+
+    def mujoco_model(self):
+        """The compiled mujoco.MjModel of the robot (no obstacles)."""
+        return self._mj_model
+
+    # ---- kinematics ----
+    def points_and_jacobians(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """One kinematics pass: body points (..., P, 3) and their Jacobians (..., P, 3, Q)."""
+        frames, batch = self._frames(q)
+        x, jac = points_and_jacobians(*frames, self.point_local.to(q), self.point_link, self.point_moves.to(q), self._hinge(q))
+        return x.reshape(*batch, *x.shape[1:]), jac.reshape(*batch, *jac.shape[1:])
+
+    def body_points(self, q: Tensor) -> Tensor:
+        """World positions of the body points, (..., Q) -> (..., P, 3)."""
+        return self.points_and_jacobians(q)[0]
+
+    def body_jacobians(self, q: Tensor) -> Tensor:
+        """∂x_p/∂q, (..., Q) -> (..., P, 3, Q)."""
+        return self.points_and_jacobians(q)[1]
+
+    def ee_point(self, q: Tensor) -> Tensor:
+        """The end-effector body's origin, (..., Q) -> (..., 3)."""
+        return self.ee_point_and_jacobian(q)[0]
+
+    def ee_jacobian(self, q: Tensor) -> Tensor:
+        """Its Jacobian, (..., Q) -> (..., 3, Q)."""
+        return self.ee_point_and_jacobian(q)[1]
+
+    def ee_point_and_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        frames, batch = self._frames(q)
+        ee = torch.tensor([self.ee_index], device=q.device)
+        x, jac = points_and_jacobians(*frames, q.new_zeros(1, 3), ee, self.ee_moves.to(q)[None], self._hinge(q))
+        return x[:, 0].reshape(*batch, 3), jac[:, 0].reshape(*batch, 3, self.dof)
+
+    def _hinge(self, like: Tensor) -> Tensor | None:
+        return None if self.all_hinge else self.hinge.to(like)
+
+    def _frames(self, q: Tensor) -> tuple[tuple[Tensor, ...], tuple[int, ...]]:
+        """Body frames and joint axes/anchors for q (..., Q) flattened to (B, Q): MuJoCo for small CPU batches."""
+        check_points(q, self.dof, "q")
+        batch = q.shape[:-1]
+        flat = q.reshape(-1, self.dof)
+        if flat.shape[0] <= SMALL_BATCH and flat.device.type == "cpu" and not flat.requires_grad:
+            return self.mujoco_frames(flat), batch
+        return self.kinematics(flat), batch
+
+    def mujoco_frames(self, q: Tensor) -> tuple[Tensor, ...]:
+        """The frames of :class:`TreeKinematics` for q (B, Q), computed by ``mj_kinematics`` one configuration at a time."""
+        import mujoco
+
+        if self._mj_data is None:
+            self._mj_data = mujoco.MjData(self._mj_model)
+        q_np = q.detach().double().numpy()
+        parts = [mujoco_frames(self._mj_model, self._mj_data, row, self._joints) for row in q_np]
+        return tuple(torch.from_numpy(np.stack([p[i] for p in parts])).to(q) for i in range(4))
+
+    def frames(self, q: Tensor) -> tuple[Tensor, ...]:
+        """Body rotations (B, NB, 3, 3), origins (B, NB, 3), joint axes and anchors (B, Q, 3) for q (B, Q)."""
+        return self._frames(q)[0]
+
+    def _levers(self, local: Tensor, link: Tensor, moves: Tensor) -> np.ndarray:
+        """Per point (P,), a configuration-independent bound on its distance to every joint anchor that moves it.
+
+        The path from the first such anchor through the later ones to the point: each segment is rigid
+        (an anchor lies on its own axis), so the sum bounds |x_p − o_j| in every configuration (hinges).
+        Used by the curvature term of the joint-space step bound.
+        """
+        rot, origin, axes, anchors = (t[0].numpy() for t in self.kinematics(self.home[None]))
+        x = (rot[link.numpy()] @ local.numpy()[..., None])[..., 0] + origin[link.numpy()]
+        levers = np.zeros(len(x))
+        for p, mask in enumerate(moves.numpy().astype(bool)):
+            chain = anchors[mask]
+            levers[p] = np.linalg.norm(np.diff(chain, axis=0), axis=-1).sum() + np.linalg.norm(x[p] - chain[-1])
+        return levers

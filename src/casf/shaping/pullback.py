@@ -1,0 +1,77 @@
+"""CASF in configuration space: workspace metrics at points on every link, pulled back and fused with joint limits.
+
+    M(q) = I + Σ_{i,k} w_ik [α ‖g_ik‖² m_ik m_ikᵀ + β (I − m_ik m_ikᵀ)] + Σ_l w_l [α_l n_l n_lᵀ + β_l (I − n_l n_lᵀ)],
+
+with g_ik = J_iᵀ n_ik the joint-space gradient of body point i's distance to workspace
+constraint k and m_ik = g_ik / ‖g_ik‖: the normal term α J_iᵀ n nᵀ J_i of the paper's
+pullback J_iᵀ M_x,i J_i, exactly. Its identity part (J_iᵀ J_i, which also slows every joint
+that moves point i *along* the surface) is left out; β acts on the joint-space tangent
+directions of each row instead, as it does in the workspace. The shaped flow is
+q̇ = M⁻¹ v, computed by the same solve as :class:`casf.CASF`.
+
+What is proven and what is measured. For one active point, a convex obstacle and the
+barrier schedule (α = α0/d): the point's distance rate is ḋ = ‖g‖ m·q̇, and the shaped
+normal speed is at most |v·m| d / (d + w α0 ‖g‖²), so d decays at most exponentially
+(continuous time). For Euler steps, :meth:`max_euler_step` covers the kinematics'
+curvature (|d²x_i/ds²| <= 2 L_i ‖q̇‖₁², L_i the point's lever) and every pair, near or
+far, so every convex obstacle keeps every body point out for any number of active
+points and limits. That the *link surfaces* stay out, between points, rests on the
+covering radius (a point-wise inflation) and is measured against MuJoCo's distances.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from casf.fields import DistanceField
+from casf.robots.constraints import RobotConstraints
+from casf.robots.robot import Robot
+from casf.shaping.casf import DEFAULTS, CASF
+
+PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
+
+
+class PullbackCASF(CASF):
+    """Whole-body CASF over joint velocities: ``shaper(q, v)`` with q, v (..., Q).
+
+    Args:
+        robot: a :class:`casf.Robot`.
+        fields: workspace obstacles (3-D fields, world metres).
+        schedule, directional, margin, gate_width, tangent_floor, compile: as :class:`casf.CASF`.
+        kappa, alpha, beta: the workspace rows' influence (1/m²), stiffness (α, or α0 in metres
+            for the barrier) and tangent stiffness; None takes the defaults (κ = 100: w = 1/2
+            at 8 cm; barrier α0 = 0.05, paper α = 20; β = 0).
+        limit_kappa, limit_alpha, limit_beta: the same for the joint limits (1/rad², rad).
+        limits: fuse the robot's joint limits (default True).
+        points: ``"body"`` (whole body) or ``"ee"`` (the end-effector point only, the task-space filter).
+        inflate: inflate obstacles by each link's covering radius (default True).
+        nearest: (point, obstacle) pairs per sample that enter the metric (the nearest ones; the
+            others only bound the step).
+    """
+
+    def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
+                 beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
+                 limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
+                 margin: float = 0.0, gate_width: float = 0.1, tangent_floor: float = 0.25, compile: bool = False):
+        if schedule not in DEFAULTS:
+            raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
+        constraints = RobotConstraints(robot, fields, points=points, inflate=inflate, nearest=nearest, limits=limits)
+        defaults = PULLBACK_DEFAULTS[schedule]
+        pairs, joints = constraints.num_pairs_rows, constraints.num_components - constraints.num_pairs_rows
+
+        def per_row(workspace, limit, default_ws, default_limit):
+            ws = float(default_ws if workspace is None else workspace)
+            lim = float(default_limit if limit is None else limit)
+            return torch.tensor([ws] * pairs + [lim] * joints, dtype=torch.float64)
+
+        super().__init__(
+            constraints,
+            kappa=per_row(kappa, limit_kappa, PULLBACK_DEFAULTS["kappa"], PULLBACK_DEFAULTS["limit_kappa"]),
+            alpha=per_row(alpha, limit_alpha, defaults["alpha"], defaults["alpha"]),
+            beta=per_row(beta, limit_beta, defaults["beta"], defaults["beta"]),
+            schedule=schedule, directional=directional, margin=margin, gate_width=gate_width,
+            tangent_floor=tangent_floor, compile=compile,
+        )
+        self.robot = robot

@@ -1,0 +1,221 @@
+"""Robots in configuration space: kinematics against MuJoCo, body points, the pullback metric, and the
+whole-body barrier checked by MuJoCo's own distances (never casf's points)."""
+
+import json
+import math
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from casf import CBFQP, PullbackCASF, Robot, Sphere
+from casf.methods import ROBOT_METHODS, make_handler
+from casf.robots.scene import MujocoScene, add_obstacles, load_obstacles, scene_fields
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module", params=["panda", "ur5e"])
+def robot(request):
+    return Robot.load(request.param)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return Robot.load("panda")
+
+
+def random_q(robot, n, seed, spread=0.4):
+    g = torch.Generator().manual_seed(seed)
+    q = robot.home + spread * torch.randn(n, robot.dof, generator=g, dtype=F64)
+    return torch.minimum(torch.maximum(q, robot.joint_limits.lower + 0.02), robot.joint_limits.upper - 0.02)
+
+
+def test_kinematics_match_mujoco_autograd_and_each_other(robot):
+    q = random_q(robot, 6, 0)
+    x, jac = robot.points_and_jacobians(q)  # 6 > SMALL_BATCH: the torch path
+    x_small, jac_small = robot.points_and_jacobians(q[:2])  # the MuJoCo path
+    assert torch.allclose(x[:2], x_small, atol=1e-10) and torch.allclose(jac[:2], jac_small, atol=1e-10)
+    model, data = robot.mujoco_model(), mujoco.MjData(robot.mujoco_model())
+    data.qpos[:] = q[0].numpy()
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)  # mj_jac reads cdof: without this it is silently wrong
+    jp = np.zeros((3, model.nv))
+    for p in range(robot.num_points):
+        mujoco.mj_jac(model, data, jp, None, x[0, p].numpy(), int(robot.point_link[p]))
+        assert np.allclose(jp, jac[0, p].numpy(), atol=1e-10)
+    auto = torch.autograd.functional.jacobian(lambda z: robot.body_points(z[None])[0], q[0])
+    assert torch.allclose(auto, jac[0], atol=1e-10)
+    assert np.allclose(robot.ee_point(q[:1])[0].numpy(), data.xpos[robot.ee_index], atol=1e-10)
+    assert robot.body_points(q.float()).dtype == torch.float32
+    assert robot.body_points(q.reshape(2, 3, -1)).shape == (2, 3, robot.num_points, 3)
+
+
+def test_body_points_cover_every_moving_link_and_report_their_radii(robot):
+    links = set(robot.point_link.tolist())
+    assert robot.num_points == 15 * len(links) and len(links) == robot.dof
+    radii = robot.covering_radius[list(links)]
+    assert (radii > 0.01).all() and (radii < 0.15).all()
+    denser = Robot(robot.model_path, points_per_link=40, home=robot.home)
+    assert (denser.covering_radius[list(links)] < radii).all()  # more points, smaller gaps
+
+
+def test_point_clearance_above_the_covering_radius_implies_mujoco_clearance(panda):
+    """Random spheres near random poses: whenever every body point clears the inflated sphere, MuJoCo agrees."""
+    g = torch.Generator().manual_seed(5)
+    cleared, checked = 0, 0
+    for trial in range(40):
+        q = random_q(panda, 1, 100 + trial)
+        points = panda.body_points(q)[0]
+        centre = points[torch.randint(len(points), (1,), generator=g)][0] + 0.12 * torch.randn(3, generator=g, dtype=F64)
+        spec = [{"type": "sphere", "center": centre.tolist(), "radius": 0.04}]
+        offset = panda.covering_radius[panda.point_link]
+        point_clear = ((points - centre).norm(dim=-1) - 0.04 - offset).min() > 0
+        if point_clear:
+            checked += 1
+            cleared += int(MujocoScene(panda, spec).clearance(q.numpy())[0] > 0)
+    assert checked >= 10 and cleared == checked
+
+
+def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
+    q = random_q(robot, 64, 1)
+    near = robot.body_points(robot.home[None])[0, robot.num_points // 2] + torch.tensor([0.0, 0.0, 0.15], dtype=F64)
+    shaper = PullbackCASF(robot, [Sphere(near.tolist(), 0.05)], schedule="barrier")
+    v = torch.randn(64, robot.dof, dtype=F64)
+    m = shaper.metric(q, v)
+    assert torch.allclose(m, m.mT) and (torch.linalg.eigvalsh(m) > 0).all()
+    u = shaper(q, v)
+    assert torch.allclose((m @ u.unsqueeze(-1)).squeeze(-1), v, atol=1e-6 * (1 + m.abs().amax()))
+    far = PullbackCASF(robot, [Sphere([25.0, 25.0, 25.0], 0.1)], limits=False)
+    assert torch.allclose(far(q, v), v, atol=1e-12) and torch.allclose(far.metric(q, v), torch.eye(robot.dof, dtype=F64).expand(64, -1, -1))
+
+
+def elbow_scene(robot):
+    """A sphere 20 cm above the elbow link at home: across the elbow's sweep, far from the end-effector."""
+    elbow_link = robot.body_names.index("link4" if robot.name == "panda" else "forearm_link")
+    points = robot.body_points(robot.home[None])[0]
+    elbow = points[robot.point_link == elbow_link].mean(0)
+    centre = elbow + torch.tensor([0.0, 0.0, 0.2], dtype=F64)
+    return [{"type": "sphere", "center": centre.tolist(), "radius": 0.06}], elbow_link
+
+
+def push_elbow(robot, shaper, q, link, target, steps, dt=0.02):
+    """Persistently drive the elbow link's centroid toward ``target`` (unit joint speed); yield the states."""
+    sel = robot.point_link == link
+    for _ in range(steps):
+        x, jac = robot.points_and_jacobians(q)
+        push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
+        push = push / push.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        q, _ = shaper.euler_step(q, push, dt)
+        yield q
+
+
+@pytest.mark.slow
+def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
+    specs, link = elbow_scene(panda)
+    scene = MujocoScene(panda, specs)
+    target = torch.tensor(specs[0]["center"], dtype=F64)
+    q = random_q(panda, 160, 2, spread=0.15)
+    q = q[torch.from_numpy(scene.clearance(q.numpy()) > 0.03)]
+    ee_clearance = (panda.ee_point(q) - target).norm(dim=-1) - 0.06
+    assert ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees the obstacle
+    results = {}
+    for name in ("none", "casf-barrier"):
+        shaper = make_handler(name, scene_fields(specs), robot=panda)
+        lowest = np.full(len(q), np.inf)
+        for q_t in push_elbow(panda, shaper, q.clone(), link, target, 80):
+            lowest = np.minimum(lowest, scene.clearance(q_t.numpy()))
+        results[name] = lowest
+    assert (results["none"] < 0).mean() > 0.9  # the push really drives the elbow in
+    assert (results["casf-barrier"] > 0).all(), results["casf-barrier"].min()
+
+
+def test_joint_limits_are_never_crossed(panda):
+    shaper = PullbackCASF(panda, [], schedule="barrier")
+    q = random_q(panda, 100, 3)
+    push = torch.sign(torch.randn(100, panda.dof, generator=torch.Generator().manual_seed(4), dtype=F64)) * 2.0
+    lower, upper = panda.joint_limits.lower, panda.joint_limits.upper
+    for _ in range(300):
+        q, _ = shaper.euler_step(q, push, 0.02)
+        assert ((q >= lower - 1e-12) & (q <= upper + 1e-12)).all()
+    assert ((q - lower).abs().min(-1).values < 0.05).float().mean() > 0.5  # most did reach a limit
+
+
+def test_max_euler_step_covers_the_kinematics_curvature(panda):
+    """A step just below the bound keeps every point pair above zero clearance, by exact FK."""
+    specs, _ = elbow_scene(panda)
+    shaper = PullbackCASF(panda, scene_fields(specs), schedule="barrier", inflate=False, alpha=1e-6)  # almost unshaped
+    q = random_q(panda, 200, 6, spread=0.3)
+    v = 5.0 * torch.randn(200, panda.dof, generator=torch.Generator().manual_seed(7), dtype=F64)
+    d0 = shaper.constraints.checked_t(q.T.contiguous()).min(0).values
+    keep = d0 > 0
+    q, v = q[keep], v[keep]
+    bound = shaper.max_euler_step(q, v)
+    assert (bound > 0).all() and not torch.isnan(bound).any()
+    step = torch.where(torch.isfinite(bound), 0.999 * bound, torch.full_like(bound, 0.05))
+    shaped = shaper(q, v)
+    assert (shaper.constraints.checked_t((q + step[:, None] * shaped).T.contiguous()).min(0).values > 0).all()
+    rash = q + 30.0 * step.clamp_max(0.05)[:, None] * shaped  # the pushes are real: far longer steps do enter
+    assert (shaper.constraints.checked_t(rash.T.contiguous()).min(0).values <= 0).any()
+
+
+def test_every_robot_method_runs_and_is_finite(panda):
+    specs, _ = elbow_scene(panda)
+    q, v = random_q(panda, 5, 8), torch.randn(5, panda.dof, dtype=F64)
+    for name in ROBOT_METHODS:
+        u = make_handler(name, scene_fields(specs), robot=panda)(q, v)
+        assert u.shape == q.shape and torch.isfinite(u).all(), name
+    cbf = make_handler("cbf", scene_fields(specs), robot=panda)
+    assert isinstance(cbf, CBFQP) and cbf.constraints.num_pairs_rows == panda.num_points  # one row per point
+
+
+def test_scene_json_builds_the_same_obstacles_in_mujoco_and_casf(tmp_path):
+    """Tiny probe spheres around each obstacle: MuJoCo's distance plus the probe radius is the casf field's distance."""
+    specs = [{"type": "sphere", "center": [0.5, 0.0, 0.5], "radius": 0.05},
+             {"type": "box", "center": [0.4, 0.3, 0.3], "half_extents": [0.05, 0.1, 0.2],
+              "rotation": [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]},
+             {"type": "cylinder", "center": [0.3, -0.3, 0.4], "axis": [0, 1, 1], "radius": 0.04, "half_height": 0.1},
+             {"type": "capsule", "a": [0.6, 0.2, 0.1], "b": [0.6, -0.2, 0.3], "radius": 0.03}]
+    path = tmp_path / "scene.json"
+    path.write_text(json.dumps({"obstacles": specs}))
+    fields = scene_fields(load_obstacles(path))
+    g = torch.Generator().manual_seed(9)
+    spec = mujoco.MjSpec()
+    names = add_obstacles(spec, specs)
+    probes = []
+    for i, obstacle in enumerate(specs):
+        centre = torch.tensor(obstacle.get("center", obstacle.get("a")), dtype=F64)
+        for j in range(20):
+            x = centre + 0.15 * torch.randn(3, generator=g, dtype=F64)
+            spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[1e-3, 0, 0], pos=x.tolist(), name=f"probe{i}_{j}")
+            probes.append((i, j, x))
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    fromto = np.zeros(6)
+    for i, j, x in probes:
+        geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, names[i])
+        probe = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, f"probe{i}_{j}")
+        d_mujoco = mujoco.mj_geomDistance(model, data, probe, geom, 1.0, fromto) + 1e-3
+        d_casf = fields[i](x[None]).item()
+        if d_casf > 0.002:  # outside (MuJoCo's penetration depth is not the signed distance inside)
+            assert abs(d_mujoco - d_casf) < 1e-4, (specs[i]["type"], d_mujoco, d_casf)
+
+
+def test_bad_input_gives_clear_errors(panda, tmp_path):
+    with pytest.raises(ValueError, match="unknown robot 'kuka'"):
+        Robot.load("kuka")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body><joint type='hinge'/></body></worldbody")
+    with pytest.raises(ValueError, match="bad.xml: MuJoCo could not load the model"):
+        Robot.load(bad)
+    with pytest.raises(FileNotFoundError, match="robot model file not found"):
+        Robot.load(tmp_path / "missing.xml")
+    with pytest.raises(ValueError, match=r"q must have shape \(\.\.\., 7\)"):
+        panda.body_points(torch.zeros(3, 6, dtype=F64))
+    with pytest.raises(ValueError, match="obstacles\\[0\\]: type must be one of"):
+        load_obstacles({"obstacles": [{"type": "torus"}]})
+    with pytest.raises(ValueError, match="workspace fields must be 3-D"):
+        PullbackCASF(panda, [Sphere([0.0, 0.0], 0.1)])
+    assert math.isfinite(float(panda.covering_radius.max()))
