@@ -4,8 +4,11 @@ States at obstacle centres, on boundaries, inside one, two and three overlapping
 capsule's segment, on a box face, at ±1e6; velocities zero, random, huge and inward; D = 2, 3, 7;
 float32 and float64; batch shapes (N, D), (1, D), (2, M, D). Anything but finite output of the
 right shape, dtype and device fails (bad input is covered by the ValueError tests beside each module).
+The joint-space handlers get the same treatment on a Panda: at, and beyond, its joint limits, with
+the elbow inside an obstacle.
 """
 
+import functools
 import math
 
 import torch
@@ -182,3 +185,38 @@ def test_a_nan_observation_is_a_value_error():
         POLICY.act(bad[:, 1], start)
     with pytest.raises(ValueError, match="start has a non-finite entry"):
         POLICY.stream(obs, torch.full((1, 2), math.inf))
+
+
+@functools.cache
+def robot_handlers():
+    """Every joint-space method over an obstacle the home pose's elbow is inside of, and one in free space."""
+    from casf.methods import ROBOT_METHODS, make_handler
+    from casf.robots import Robot
+
+    robot = Robot.load("panda")
+    elbow = robot.body_points(robot.home[None])[0, 50]
+    fields = [Sphere(elbow.tolist(), 0.08), Box([0.5, 0.0, 0.3], [0.05, 0.05, 0.05])]
+    return robot, {name: make_handler(name, fields, robot=robot) for name in ROBOT_METHODS}
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(st.sampled_from(["home", "at-limits", "beyond-limits", "random"]), st.sampled_from(VELOCITIES[:4]),
+       st.sampled_from([torch.float32, torch.float64]), st.integers(0, 1000))
+def test_joint_space_handlers_are_finite_on_degenerate_input(state, velocity, dtype, seed):
+    robot, handlers = robot_handlers()
+    g = torch.Generator().manual_seed(seed)
+    lower, upper = robot.joint_limits.lower, robot.joint_limits.upper
+    q = {"home": robot.home.expand(3, -1), "at-limits": torch.stack([lower, upper, lower]),
+         "beyond-limits": torch.stack([lower - 0.5, upper + 0.5, robot.home]),
+         "random": robot.home + torch.randn(3, robot.dof, generator=g, dtype=torch.float64)}[state]
+    v = {"zero": torch.zeros(3, robot.dof, dtype=torch.float64), "random": torch.randn(3, robot.dof, generator=g, dtype=torch.float64),
+         "huge": 1e6 * torch.randn(3, robot.dof, generator=g, dtype=torch.float64), "inward": robot.home - q}[velocity]
+    q, v = q.to(dtype).contiguous(), v.to(dtype)
+    for name, handler in handlers.items():
+        assert_finite_like(handler(q, v), q, q.shape, name)
+        q_next, h = handler.euler_step(q, v, 0.01)
+        assert_finite_like(q_next, q, q.shape, f"{name} euler_step")
+        assert ((h >= 0) & (h <= 0.01)).all(), name
+        if hasattr(handler, "max_euler_step"):
+            bound = handler.max_euler_step(q, v)
+            assert not torch.isnan(bound).any() and (bound >= 0).all(), name

@@ -11,6 +11,7 @@ import torch
 
 from casf import CBFQP, PullbackCASF, Robot, Sphere
 from casf.methods import ROBOT_METHODS, make_handler
+from casf.bench.arm_barrier import elbow_scene, elbow_starts, push_elbow
 from casf.robots.scene import MujocoScene, add_obstacles, load_obstacles, scene_fields
 
 F64 = torch.float64
@@ -91,43 +92,23 @@ def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
     assert torch.allclose(far(q, v), v, atol=1e-12) and torch.allclose(far.metric(q, v), torch.eye(robot.dof, dtype=F64).expand(64, -1, -1))
 
 
-def elbow_scene(robot):
-    """A sphere 20 cm above the elbow link at home: across the elbow's sweep, far from the end-effector."""
-    elbow_link = robot.body_names.index("link4" if robot.name == "panda" else "forearm_link")
-    points = robot.body_points(robot.home[None])[0]
-    elbow = points[robot.point_link == elbow_link].mean(0)
-    centre = elbow + torch.tensor([0.0, 0.0, 0.2], dtype=F64)
-    return [{"type": "sphere", "center": centre.tolist(), "radius": 0.06}], elbow_link
-
-
-def push_elbow(robot, shaper, q, link, target, steps, dt=0.02):
-    """Persistently drive the elbow link's centroid toward ``target`` (unit joint speed); yield the states."""
-    sel = robot.point_link == link
-    for _ in range(steps):
-        x, jac = robot.points_and_jacobians(q)
-        push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
-        push = push / push.norm(dim=-1, keepdim=True).clamp_min(1e-12)
-        q, _ = shaper.euler_step(q, push, dt)
-        yield q
-
-
 @pytest.mark.slow
 def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     specs, link = elbow_scene(panda)
     scene = MujocoScene(panda, specs)
     target = torch.tensor(specs[0]["center"], dtype=F64)
-    q = random_q(panda, 160, 2, spread=0.15)
-    q = q[torch.from_numpy(scene.clearance(q.numpy()) > 0.03)]
+    q = elbow_starts(panda, scene, 160, seed=2)
     ee_clearance = (panda.ee_point(q) - target).norm(dim=-1) - 0.06
-    assert ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees the obstacle
+    assert len(q) > 100 and ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees it
     results = {}
-    for name in ("none", "casf-barrier"):
+    for name in ("none", "ee-casf", "casf-barrier"):
         shaper = make_handler(name, scene_fields(specs), robot=panda)
         lowest = np.full(len(q), np.inf)
-        for q_t in push_elbow(panda, shaper, q.clone(), link, target, 80):
+        for q_t, _ in push_elbow(panda, shaper, q.clone(), link, target, 80):
             lowest = np.minimum(lowest, scene.clearance(q_t.numpy()))
         results[name] = lowest
     assert (results["none"] < 0).mean() > 0.9  # the push really drives the elbow in
+    assert (results["ee-casf"] < 0).mean() > 0.9  # the end-effector-only filter does not see it
     assert (results["casf-barrier"] > 0).all(), results["casf-barrier"].min()
 
 
@@ -219,3 +200,27 @@ def test_bad_input_gives_clear_errors(panda, tmp_path):
     with pytest.raises(ValueError, match="workspace fields must be 3-D"):
         PullbackCASF(panda, [Sphere([0.0, 0.0], 0.1)])
     assert math.isfinite(float(panda.covering_radius.max()))
+
+
+def test_full_pullback_also_slows_sliding_along_the_obstacle_and_normal_does_not(panda):
+    """The paper's J_iᵀ M_x,i J_i (with the identity) brakes tangential elbow motion; the default normal-only term barely."""
+    from casf.plots.robot_figure import elbow_obstacle
+
+    centre, elbow = elbow_obstacle(panda, 0.05, clearance=0.02)
+    q = panda.home[None].clone()
+    x, jac = panda.points_and_jacobians(q)
+    sel = panda.point_link == elbow
+    x_e, j_e = x[0, sel].mean(0), jac[0, sel].mean(0)
+    n = torch.nn.functional.normalize(x_e - centre, dim=0)
+    ratios = {}
+    for name, direction in (("tangential", torch.nn.functional.normalize(torch.linalg.cross(n, torch.tensor([1.0, 0, 0], dtype=F64)), dim=0)),
+                            ("approach", -n)):
+        v = torch.linalg.pinv(j_e) @ direction
+        v = (v / v.norm())[None]
+        for pullback in ("normal", "full"):
+            u = PullbackCASF(panda, [Sphere(centre.tolist(), 0.05)], schedule="barrier", pullback=pullback)(q, v)
+            ratios[name, pullback] = float((j_e @ u[0]) @ direction / ((j_e @ v[0]) @ direction))
+    assert ratios["tangential", "normal"] > 0.9 and ratios["tangential", "full"] < 0.8
+    assert ratios["approach", "normal"] < 0.9 and ratios["approach", "full"] < 0.9
+    with pytest.raises(ValueError, match="not with directional"):
+        PullbackCASF(panda, [Sphere(centre.tolist(), 0.05)], pullback="full", directional=True)

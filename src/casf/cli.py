@@ -27,21 +27,33 @@ def cmd_plot_shaping(args) -> None:
     print(f"wrote {plot_shaping(args.out, resolution=args.resolution)}")
 
 
+def cmd_plot_robot(args) -> None:
+    from casf.plots.robot_figure import plot_robot
+
+    print(f"wrote {plot_robot(args.robot, args.out)}")
+
+
 def cmd_bench_speed(args) -> None:
     from casf.bench.report import write_report
-    from casf.bench.speed import format_table, run_speed
+    from casf.bench.speed import format_arm_table, format_table, run_arm_speed, run_speed
 
     torch.manual_seed(args.seed)
     if args.threads:
         torch.set_num_threads(args.threads)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
-        sys.exit("--device cuda requested but torch.cuda.is_available() is False")
-    rows = run_speed(
+        raise ValueError("--device cuda requested but torch.cuda.is_available() is False")
+    progress = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
+    rows = [] if args.arm_only else run_speed(
         dims=_ints(args.dims), constraints=_ints(args.constraints), batches=_ints(args.batches), device=args.device,
-        dtype=DTYPES[args.dtype], compile=args.compile, min_time=args.min_time, seed=args.seed,
-        progress=(lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None,
+        dtype=DTYPES[args.dtype], compile=args.compile, min_time=args.min_time, seed=args.seed, progress=progress,
     )
-    print(format_table(rows))
+    if rows:
+        print(format_table(rows))
+    if args.robots:
+        arm = run_arm_speed(robots=args.robots.split(","), obstacles=args.obstacles, batches=_ints(args.arm_batches),
+                            dtype=DTYPES[args.dtype], min_time=args.min_time, seed=args.seed, progress=progress)
+        print(format_arm_table(arm))
+        rows += arm
     if args.json:
         print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, device=args.device, dtype=args.dtype)}")
 
@@ -57,6 +69,26 @@ def cmd_bench_barrier(args) -> None:
     print(format_table(rows))
     if args.json:
         print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='barrier-interacting-constraints', dtype='float64')}")
+
+
+def cmd_bench_arm_barrier(args) -> None:
+    from casf.bench.arm_barrier import run_arm_barrier
+    from casf.bench.report import write_report
+    from casf.methods import ROBOT_METHODS
+
+    methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
+    unknown = [m for m in methods if m not in ROBOT_METHODS]
+    if unknown:
+        raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
+    rows = run_arm_barrier(args.robot, methods, rollouts=args.rollouts, steps=args.steps, dt=args.dt, seed=args.seed,
+                           progress=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
+    print("| method | rollouts | collision rate | max penetration (mm) | min clearance (mm) | joint-limit crossings | mean h / dt |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['method']} | {r['rollouts']} | {r['collision_rate']:.3f} | {1000 * r['max_penetration']:.1f} | "
+              f"{1000 * r['min_clearance']:.2f} | {r['joint_limit_crossings']} | {r['mean_step_fraction']:.2f} |")
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='arm-barrier')}")
 
 
 def _lasa_setup(args):
@@ -213,6 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     shaping.add_argument("--out", default="shaping.png")
     shaping.add_argument("--resolution", type=int, default=60, help="grid points per axis")
     shaping.set_defaults(func=cmd_plot_shaping)
+    robot_plot = plot.add_parser("robot", help="collision meshes with body points; whole-body shaping at one pose")
+    robot_plot.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
+    robot_plot.add_argument("--out", default="robot.png")
+    robot_plot.set_defaults(func=cmd_plot_robot)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="benchmark", required=True)
     speed = bench.add_parser("speed", help="time per call / per sample of every handler")
@@ -225,6 +261,10 @@ def build_parser() -> argparse.ArgumentParser:
     speed.add_argument("--compile", action="store_true", help="also time CASF-barrier through torch.compile")
     speed.add_argument("--min-time", type=float, default=0.3, help="seconds of repeats per configuration")
     speed.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    speed.add_argument("--robots", default="panda", help="arm rows for these robots ('' for none): Panda, 105 points, joint limits")
+    speed.add_argument("--obstacles", type=int, default=8, help="workspace obstacles in the arm rows")
+    speed.add_argument("--arm-batches", default="1,64,1024")
+    speed.add_argument("--arm-only", action="store_true", help="only the arm rows")
     speed.add_argument("--seed", type=int, default=0)
     speed.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
     speed.set_defaults(func=cmd_bench_speed)
@@ -241,6 +281,17 @@ def build_parser() -> argparse.ArgumentParser:
     barrier.add_argument("--seed", type=int, default=0)
     barrier.add_argument("--no-progress", action="store_true")
     barrier.set_defaults(func=cmd_bench_barrier)
+
+    arm_barrier = bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
+    arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
+    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
+    arm_barrier.add_argument("--rollouts", type=int, default=1000, help="random starts (those in contact are dropped)")
+    arm_barrier.add_argument("--steps", type=int, default=80)
+    arm_barrier.add_argument("--dt", type=float, default=0.02)
+    arm_barrier.add_argument("--json")
+    arm_barrier.add_argument("--seed", type=int, default=0)
+    arm_barrier.add_argument("--no-progress", action="store_true")
+    arm_barrier.set_defaults(func=cmd_bench_arm_barrier)
 
     lasa = bench.add_parser("lasa", help="LASA with obstacles: train an SFP per shape, every method, Table II")
     lasa.add_argument("--shapes", help="comma-separated LASA shapes (default: the paper's 9; --quick: Sshape)")

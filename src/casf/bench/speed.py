@@ -112,6 +112,73 @@ def run_speed(
     return rows
 
 
+ARM_METHODS = ("casf-barrier", "casf-barrier-compiled", "casf-directional", "ee-casf", "cbf")
+ARM_BATCHES = (1, 64, 1024)
+
+
+def arm_scene(robot, obstacles: int, seed: int) -> list[dict]:
+    """``obstacles`` spheres, boxes and cylinders (in turn) 5–20 cm from random body points of the home pose."""
+    g = torch.Generator().manual_seed(seed)
+    points = robot.body_points(robot.home[None])[0]
+    specs = []
+    for i in range(obstacles):
+        centre = points[torch.randint(len(points), (1,), generator=g)][0]
+        centre = (centre + torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
+                  * (0.05 + 0.15 * torch.rand(1, generator=g, dtype=torch.float64))).tolist()
+        specs.append([{"type": "sphere", "center": centre, "radius": 0.05},
+                      {"type": "box", "center": centre, "half_extents": [0.04, 0.05, 0.06]},
+                      {"type": "cylinder", "center": centre, "axis": [0.0, 0.0, 1.0], "radius": 0.03, "half_height": 0.1}][i % 3])
+    return specs
+
+
+def run_arm_speed(robots: Iterable[str] = ("panda",), obstacles: int = 8, batches: Iterable[int] = ARM_BATCHES,
+                  methods: Iterable[str] = ARM_METHODS, dtype: torch.dtype = torch.float32, min_time: float = 0.3,
+                  max_qp_batch: int = 64, seed: int = 0, progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Rows {"method", "robot", "dof", "points", "obstacles", "batch", "us_per_call", "ns_per_sample"}: the full
+    joint-space step (kinematics, point Jacobians or row gradients, metric, solve) of each handler at q near home.
+
+    The CBF-QP (one daqp call per sample, one row per body point and obstacle plus the joint limits)
+    is timed up to ``max_qp_batch`` samples; ``casf-barrier-compiled`` is the barrier with ``compile=True``
+    (its compilation, tens of seconds, happens in the untimed warm-up call).
+    """
+    from casf.methods import make_handler
+    from casf.robots import Robot
+    from casf.robots.scene import scene_fields
+
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for name in robots:
+        robot = Robot.load(name)
+        fields = scene_fields(arm_scene(robot, obstacles, seed))
+        for method in methods:
+            compiled = method.endswith("-compiled")
+            if compiled:
+                torch._dynamo.reset()
+            handler = make_handler(method.removesuffix("-compiled"), fields, robot=robot, **({"compile": True} if compiled else {}))
+            handler = handler.to(dtype=dtype)
+            for batch in batches:
+                if method == "cbf" and batch > max_qp_batch:
+                    continue
+                q = (robot.home + 0.2 * torch.randn(batch, robot.dof, generator=g, dtype=torch.float64)).to(dtype)
+                v = torch.nn.functional.normalize(torch.randn(batch, robot.dof, generator=g), dim=-1).to(dtype)
+                with torch.no_grad():
+                    seconds = time_call(lambda: handler(q, v), min_time, lambda: None)
+                row = {"method": method, "robot": name, "dof": robot.dof, "points": robot.num_points, "obstacles": obstacles,
+                       "batch": batch, "us_per_call": seconds * 1e6, "ns_per_sample": seconds * 1e9 / batch}
+                rows.append(row)
+                if progress:
+                    progress(f"{method:>17} {name} B={batch:<6} {row['us_per_call']:10.1f} us/call {row['ns_per_sample']:10.1f} ns/sample")
+    return rows
+
+
+def format_arm_table(rows: list[dict]) -> str:
+    lines = [f"{'method':>17} {'robot':>6} {'Q':>2} {'points':>6} {'obst':>4} {'batch':>6} {'us/call':>10} {'ns/sample':>10}"]
+    for r in rows:
+        lines.append(f"{r['method']:>17} {r['robot']:>6} {r['dof']:>2} {r['points']:>6} {r['obstacles']:>4} {r['batch']:>6} "
+                     f"{r['us_per_call']:>10.1f} {r['ns_per_sample']:>10.1f}")
+    return "\n".join(lines)
+
+
 def format_table(rows: list[dict]) -> str:
     """A fixed-width table, one line per configuration, grouped by (D, K)."""
     lines = [f"{'method':>22} {'D':>2} {'K':>3} {'batch':>6} {'us/call':>10} {'ns/sample':>10}"]

@@ -28,7 +28,11 @@ class ConstraintRows(NamedTuple):
     - ``checked`` (C, B) or None: the distances that must be re-evaluated at the end of a step
       (non-convex components; every body point of a robot), by the set's ``checked_t``;
     - ``far`` (2, B) or None: a distance and a speed-per-‖u‖₁ bound covering constraints that are not
-      rows (a robot's pairs beyond its nearest): h <= θ d / (L ‖u‖₁ + L ‖u‖₁² h) keeps them.
+      rows (a robot's pairs beyond its nearest): h <= θ d / (L ‖u‖₁ + L ‖u‖₁² h) keeps them;
+    - ``extra`` (R, B) or None: a constant stiffness e added to the row's scheduled one (the metric
+      term becomes w (α + e) rate² n nᵀ): the pulled-back identity of the paper's J_iᵀ M_x,i J_i;
+    - ``tangent`` (R,) bool or None: rows that only add metric (tangent directions of a pulled-back
+      identity), not constraints: no step bound, no approach gate.
     """
 
     d: Tensor
@@ -37,6 +41,8 @@ class ConstraintRows(NamedTuple):
     curvature: Tensor | None = None
     checked: Tensor | None = None
     far: Tensor | None = None
+    extra: Tensor | None = None
+    tangent: Tensor | None = None
 
 
 class DistanceField(nn.Module):

@@ -36,19 +36,23 @@ def as_field_list(fields: DistanceField | Sequence[DistanceField], name: str = "
 class FieldStack(nn.Module):
     """All components of a list of fields, evaluated together: (..., K) distances, (..., K, D) gradients.
 
-    Consecutive primitives of one class are merged into one batched field, so a
-    list of 32 spheres costs one evaluation, not 32.
+    Primitives of one class are merged into one batched field, wherever they stand in
+    the list, so 32 spheres (or spheres, boxes and cylinders interleaved) cost one
+    evaluation per class; the components come back in the order of the list.
     """
 
     def __init__(self, fields: DistanceField | Sequence[DistanceField]):
         super().__init__()
         items = as_field_list(fields)
         self.dim = items[0].dim
-        self.fields = nn.ModuleList(_merge_consecutive(items))
-        self.num_components = sum(f.num_components for f in self.fields)
+        merged, order = _merge_by_class(items)
+        self.fields = nn.ModuleList(merged)
+        self.num_components = len(order)
         self.unit_gradient = all(f.unit_gradient for f in self.fields)
+        self.register_buffer("order", torch.tensor(order, dtype=torch.long), persistent=False)  # merged index of component k
+        self.reordered = order != list(range(len(order)))
         convexity = [c for f in self.fields for c in f.component_convexity()]
-        self.register_buffer("convex", torch.tensor(convexity, dtype=torch.bool), persistent=False)  # (K,)
+        self.register_buffer("convex", torch.tensor(convexity, dtype=torch.bool)[self.order], persistent=False)  # (K,)
         self.all_convex = all(convexity)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -75,20 +79,34 @@ class FieldStack(nn.Module):
             d, g = parts[0]
         else:
             d, g = torch.cat([d for d, _ in parts], dim=axis), torch.cat([g for _, g in parts], dim=normal_axis)
+        if self.reordered:
+            d, g = d.index_select(axis, self.order), g.index_select(normal_axis, self.order)
         if not self.unit_gradient:
             d_axis = -1 if axis == -1 else 1
             g = g / torch.linalg.vector_norm(g, dim=d_axis, keepdim=True).clamp_min(torch.finfo(g.dtype).tiny)
         return d, g
 
 
-def _merge_consecutive(items: list[DistanceField]) -> list[DistanceField]:
-    groups: list[list[DistanceField]] = []
-    for f in items:
-        if groups and isinstance(f, Primitive) and type(f) is type(groups[-1][0]):
-            groups[-1].append(f)
+def _merge_by_class(items: list[DistanceField]) -> tuple[list[DistanceField], list[int]]:
+    """Primitives grouped by class (in order of first appearance), other fields alone; and for every
+    component of the original list its index among the merged fields' components."""
+    groups: list[list[int]] = []
+    for i, f in enumerate(items):
+        home = next((g for g in groups if isinstance(f, Primitive) and type(items[g[0]]) is type(f) and f.dim == items[g[0]].dim), None)
+        if home is None:
+            groups.append([i])
         else:
-            groups.append([f])
-    return [g[0] if len(g) == 1 else concatenate(g) for g in groups]
+            home.append(i)
+    merged_index: dict[tuple[int, int], int] = {}
+    count = 0
+    for g in groups:
+        for i in g:
+            for c in range(items[i].num_components):
+                merged_index[(i, c)] = count
+                count += 1
+    order = [merged_index[(i, c)] for i, f in enumerate(items) for c in range(f.num_components)]
+    merged = [items[g[0]] if len(g) == 1 else concatenate([items[i] for i in g]) for g in groups]
+    return merged, order
 
 
 def _member_values(members: nn.ModuleList, x: Tensor) -> tuple[Tensor, Tensor]:

@@ -117,20 +117,21 @@ class Sphere(Primitive):
         return dist - self._p("radius", xt).unsqueeze(-1), n
 
 
-def box_distance(p: Tensor, half: Tensor) -> tuple[Tensor, Tensor]:
+def box_distance(p: Tensor, half: Tensor, dim: int = -1) -> tuple[Tensor, Tensor]:
     """Exact SDF of the box |p_i| <= h_i in its own frame, and its gradient there.
 
     d = ‖max(q, 0)‖ + min(max_i q_i, 0), q = |p| − h. Outside, ∇d = sign(p) ⊙ q⁺/‖q⁺‖;
     inside, ∇d = sign(p_i) e_i for the face i = argmax q (first index on ties, sign(0) = +1).
 
-    Shapes: p (..., D), half broadcastable to p; returns (...), (..., D).
+    Shapes: p (..., D) with the coordinates along ``dim``, half broadcastable to p; returns
+    the distance without that axis and the gradient shaped like p.
     """
     sign = (2.0 * p.sign() + 1.0).sign()  # sign with sign(0) = +1
     q = p.abs() - half
-    q_max, face = q.max(dim=-1, keepdim=True)
-    inside_dir = torch.zeros_like(q).scatter_(-1, face, 1.0)
-    direction, out_norm = unit_or_fallback(q.clamp_min(0.0), inside_dir)  # inside_dir where q <= 0
-    return out_norm + q_max.squeeze(-1).clamp_max(0.0), sign * direction
+    q_max, face = q.max(dim=dim, keepdim=True)
+    inside_dir = torch.zeros_like(q).scatter_(dim, face, 1.0)
+    direction, out_norm = unit_or_fallback(q.clamp_min(0.0), inside_dir, dim=dim)  # inside_dir where q <= 0
+    return out_norm + q_max.squeeze(dim).clamp_max(0.0), sign * direction
 
 
 class Box(Primitive):
@@ -172,6 +173,13 @@ class Box(Primitive):
         d, g_local = box_distance(local, self._p("half_extents", x))
         return d, (rot @ g_local.unsqueeze(-1)).squeeze(-1)
 
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        rot = self._p("rotation", xt).unsqueeze(-1)  # (K, D, D, 1); elementwise: tiny batched matmuls are slow on CPU
+        diff = xt.unsqueeze(0) - self._p("center", xt).unsqueeze(-1)  # (K, D, B)
+        local = (rot * diff.unsqueeze(2)).sum(1)  # Rᵀ(x − c): Σ_j R_ji diff_j, (K, D, B)
+        d, g_local = box_distance(local, self._p("half_extents", xt).unsqueeze(-1), dim=1)
+        return d, (rot * g_local.unsqueeze(1)).sum(2)  # R g: Σ_i R_ji g_i
+
 
 class Cylinder(Primitive):
     """A finite solid cylinder: axis through ``center`` along ``axis``, radius r, half height H.
@@ -206,6 +214,15 @@ class Cylinder(Primitive):
         half = torch.stack([self._p("radius", x), self._p("half_height", x)], dim=-1)
         d, g_local = box_distance(local, half)
         return d, g_local[..., :1] * radial + g_local[..., 1:] * axis
+
+    def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
+        axis = self._p("axis", xt).unsqueeze(-1)  # (K, D, 1)
+        diff = xt.unsqueeze(0) - self._p("center", xt).unsqueeze(-1)  # (K, D, B)
+        h = (diff * axis).sum(1, keepdim=True)  # (K, 1, B)
+        radial, rho = unit_or_fallback(diff - h * axis, perpendicular_unit(axis.squeeze(-1)).unsqueeze(-1), dim=1)
+        half = torch.stack([self._p("radius", xt), self._p("half_height", xt)], dim=-1).unsqueeze(-1)  # (K, 2, 1)
+        d, g_local = box_distance(torch.cat([rho.unsqueeze(1), h], dim=1), half, dim=1)
+        return d, g_local[:, :1] * radial + g_local[:, 1:] * axis
 
 
 class Capsule(Primitive):

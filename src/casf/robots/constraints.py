@@ -25,7 +25,7 @@ import torch
 from torch import Tensor, nn
 
 from casf.fields import ConstraintRows, DistanceField, FieldStack
-from casf.fields.base import unit_or_fallback
+from casf.fields.base import perpendicular_unit, unit_or_fallback
 from casf.robots.kinematics import point_positions
 from casf.robots.robot import Robot
 
@@ -42,10 +42,13 @@ class RobotConstraints(nn.Module):
         inflate: subtract each link's covering radius from its points' distances (default True).
         nearest: how many (point, constraint) pairs per sample become rows.
         limits: include the joint limits.
+        identity: None (default) for the normal term alone; a tangent stiffness τ for the paper's full
+            pullback J_iᵀ [I + α n nᵀ + β (I − n nᵀ)] J_i: each pair's normal row gets a constant extra
+            stiffness 1 and two more rows along J_iᵀ t (t ⟂ n) get τ = 1 + β (metric only).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, *, points: str = "body",
-                 inflate: bool = True, nearest: int = 48, limits: bool = True):
+                 inflate: bool = True, nearest: int = 48, limits: bool = True, identity: float | None = None):
         super().__init__()
         if points not in POINT_SETS:
             raise ValueError(f"points must be one of {POINT_SETS}, got {points!r}")
@@ -73,7 +76,9 @@ class RobotConstraints(nn.Module):
         self.pairs = local.shape[0] * k
         self.num_pairs_rows = min(nearest, self.pairs)
         self.limits = robot.joint_limits if limits else None
-        self.num_components = self.num_pairs_rows + (2 * robot.dof if limits else 0)
+        self.identity = None if identity is None else float(identity)
+        self.num_tangent_rows = 0 if identity is None else 2 * self.num_pairs_rows
+        self.num_components = self.num_pairs_rows + self.num_tangent_rows + (2 * robot.dof if limits else 0)
         if self.num_components == 0:
             raise ValueError("no constraints: give workspace fields or keep the joint limits")
 
@@ -89,7 +94,11 @@ class RobotConstraints(nn.Module):
             d_all, n_all = self._pair_distances(x)  # (B, P·K), (B, P·K, 3)
             checked = d_all.T
             m = self.num_pairs_rows
-            d_sel, idx = torch.topk(d_all, m, dim=-1, largest=False)  # (B, M)
+            far_needed = self.pairs > m
+            d_sel, idx = torch.topk(d_all, m + far_needed, dim=-1, largest=False, sorted=True)  # (B, M [+ 1])
+            if far_needed:  # the (M+1)-th nearest pair bounds every pair that is not a row
+                far = torch.stack([d_sel[:, -1], torch.full_like(d_sel[:, -1], float(self.lever.max()))])
+                d_sel, idx = d_sel[:, :m], idx[:, :m]
             k = self.workspace.num_components
             point = idx // k
             x_sel = torch.gather(x, 1, point.unsqueeze(-1).expand(-1, -1, 3))  # (B, M, 3)
@@ -100,17 +109,28 @@ class RobotConstraints(nn.Module):
             parts_n.append(normal.permute(1, 2, 0))
             parts_rate.append(rate.T)
             parts_curv.append(self.lever.to(q)[point].T)
-            if self.pairs > m:
-                d_far = torch.topk(d_all, m + 1, dim=-1, largest=False).values[:, -1]
-                far = torch.stack([d_far, torch.full_like(d_far, float(self.lever.max()))])
+            if self.identity is not None:  # the pulled-back identity's tangent directions J_iᵀ t1, J_iᵀ t2
+                t1 = perpendicular_unit(n_sel)
+                for t in (t1, torch.linalg.cross(n_sel, t1, dim=-1)):
+                    tangent, t_rate = unit_or_fallback(self._gradients(x_sel, t, axes, anchors, self.moves.to(q)[point]))
+                    parts_d.append(d_sel.T)
+                    parts_n.append(tangent.permute(1, 2, 0))
+                    parts_rate.append(t_rate.T)
+                    parts_curv.append(torch.zeros_like(d_sel.T))
         if self.limits is not None:
             d_l, n_l = self.limits._components_t(qt)
             parts_d.append(d_l)
             parts_n.append(n_l)
             parts_rate.append(torch.ones_like(d_l))
             parts_curv.append(torch.zeros_like(d_l))
-        return ConstraintRows(torch.cat(parts_d), torch.cat(parts_n), torch.cat(parts_rate), torch.cat(parts_curv),
+        rows = ConstraintRows(torch.cat(parts_d), torch.cat(parts_n), torch.cat(parts_rate), torch.cat(parts_curv),
                               checked=checked, far=far)
+        if self.identity is None:
+            return rows
+        m, limits = self.num_pairs_rows, rows.d.shape[0] - 3 * self.num_pairs_rows
+        extra = torch.cat([torch.ones(m), torch.full((2 * m,), self.identity), torch.zeros(limits)]).to(q)
+        tangent = torch.cat([torch.zeros(m), torch.ones(2 * m), torch.zeros(limits)]).to(device=q.device, dtype=torch.bool)
+        return rows._replace(extra=extra[:, None].expand_as(rows.d), tangent=tangent)
 
     def checked_t(self, qt: Tensor) -> Tensor:
         """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check."""

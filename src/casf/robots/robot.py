@@ -124,14 +124,11 @@ class Robot(nn.Module):
         return None if self.all_hinge else self.hinge.to(like)
 
     def _frames(self, q: Tensor) -> tuple[tuple[Tensor, ...], tuple[int, ...]]:
-        """Body frames and joint axes/anchors for q (..., Q) flattened to (B, Q): MuJoCo for small CPU batches."""
+        """Checked q (..., Q): the frames of q flattened to (B, Q), and the batch shape."""
         check_points(q, self.dof, "q")
-        batch = q.shape[:-1]
-        flat = q.reshape(-1, self.dof)
-        if flat.shape[0] <= SMALL_BATCH and flat.device.type == "cpu" and not flat.requires_grad:
-            return self.mujoco_frames(flat), batch
-        return self.kinematics(flat), batch
+        return self.frames(q.reshape(-1, self.dof)), q.shape[:-1]
 
+    @torch.compiler.disable  # C code: torch.compile runs it as it is
     def mujoco_frames(self, q: Tensor) -> tuple[Tensor, ...]:
         """The frames of :class:`TreeKinematics` for q (B, Q), computed by ``mj_kinematics`` one configuration at a time."""
         import mujoco
@@ -143,8 +140,13 @@ class Robot(nn.Module):
         return tuple(torch.from_numpy(np.stack([p[i] for p in parts])).to(q) for i in range(4))
 
     def frames(self, q: Tensor) -> tuple[Tensor, ...]:
-        """Body rotations (B, NB, 3, 3), origins (B, NB, 3), joint axes and anchors (B, Q, 3) for q (B, Q)."""
-        return self._frames(q)[0]
+        """Body rotations (B, NB, 3, 3), origins (B, NB, 3), joint axes and anchors (B, Q, 3) for q (B, Q), unchecked.
+
+        MuJoCo's ``mj_kinematics`` for at most ``SMALL_BATCH`` configurations on the CPU, else the torch kernel.
+        """
+        if q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad:
+            return self.mujoco_frames(q)
+        return self.kinematics(q)
 
     def _levers(self, local: Tensor, link: Tensor, moves: Tensor) -> np.ndarray:
         """Per point (P,), a configuration-independent bound on its distance to every joint anchor that moves it.

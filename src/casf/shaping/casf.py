@@ -117,7 +117,7 @@ class CASF(ConstraintHandler):
         self.register_buffer("alpha", self._per_constraint(defaults["alpha"] if alpha is None else alpha, "alpha", k))
         self.register_buffer("beta", self._per_constraint(defaults["beta"] if beta is None else beta, "beta", k))
         require_positive(self.kappa, "kappa")
-        require_positive(self.alpha, "alpha", allow_zero=schedule == "paper")
+        require_positive(self.alpha, "alpha", allow_zero=True)  # α = 0: a row without shaping
         if (self.beta <= -1.0).any():
             raise ValueError(f"beta must be > -1 (M positive definite), got {self.beta.tolist()}")
 
@@ -199,18 +199,21 @@ class CASF(ConstraintHandler):
         return (xt + h * ut).T.reshape(x.shape), h.reshape(x.shape[:-1])
 
     def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor) -> Tensor:
-        """Shorten h (B) where a checked distance loses more than θ of its clearance over the step; 0 at the end."""
+        """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
+
+        A failed step is halved, but never below the provable curvature bound where the rows have
+        one (a step at that bound is accepted unchecked); without one, after ``MAX_HALVINGS`` the
+        sample gets h = 0.
+        """
         floor = rows.checked - STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
-        for attempt in range(MAX_HALVINGS + 1):
+        proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
+        for _ in range(MAX_HALVINGS + 1):
             d_next = self.constraints.checked_t(xt + h * ut) - self.margin
-            bad = (d_next < floor).any(0)  # (B,)
+            bad = (d_next < floor).any(0) & (h > proven)  # (B,)
             if not bool(bad.any()):
                 return h
-            if attempt == 0 and rows.curvature is not None:
-                h = torch.where(bad, torch.minimum(h, step_bound(rows, ut, vt, STEP_FRACTION)), h)
-            else:
-                h = torch.where(bad, 0.5 * h, h)
-        return torch.where(bad, torch.zeros_like(h), h)
+            h = torch.where(bad, torch.maximum(0.5 * h, torch.minimum(proven, h)), h)
+        return torch.where(bad, torch.minimum(proven, h), h)
 
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
         """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
@@ -224,6 +227,8 @@ class CASF(ConstraintHandler):
         w = self._influence_t(d, rows.n, v, u)
         c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
         p, q = normal_stiffness_ratio(d, alpha, self.schedule)
+        if rows.extra is not None:  # a constant stiffness on top of the schedule: (α + e) = (p + e q) / q
+            p = p + rows.extra * q
         if rows.rate is not None:  # pulled back: J_iᵀ α n nᵀ J_i = α ‖J_iᵀ n‖² m mᵀ
             p = p * rows.rate.square()
         excess = w * (p - beta * q).clamp_min(0.0)  # w (α rate² − β)⁺ q
@@ -237,7 +242,7 @@ class CASF(ConstraintHandler):
         for those that u approaches: g_k = max(g(s_k(v)), g(s_k(u))).
         """
         w = gaussian_influence(d, self.kappa.to(d)[:, None])
-        if self.directional:
+        if self.directional:  # (tangent rows are refused in directional mode by PullbackCASF)
             gate = _gate_t(n, v, self.gate_width)
             w = w * (gate if u is None else torch.maximum(gate, _gate_t(n, u, self.gate_width)))
         return w

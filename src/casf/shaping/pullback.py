@@ -4,10 +4,13 @@
 
 with g_ik = J_iᵀ n_ik the joint-space gradient of body point i's distance to workspace
 constraint k and m_ik = g_ik / ‖g_ik‖: the normal term α J_iᵀ n nᵀ J_i of the paper's
-pullback J_iᵀ M_x,i J_i, exactly. Its identity part (J_iᵀ J_i, which also slows every joint
-that moves point i *along* the surface) is left out; β acts on the joint-space tangent
-directions of each row instead, as it does in the workspace. The shaped flow is
-q̇ = M⁻¹ v, computed by the same solve as :class:`casf.CASF`.
+pullback J_iᵀ M_x,i J_i, exactly (``pullback="normal"``, the default). Its identity part
+(J_iᵀ J_i, which also slows every joint that moves point i *along* the surface) is left out;
+β acts on the joint-space tangent directions of each row instead, as it does in the
+workspace. ``pullback="full"`` is the paper's literal form,
+M = I + Σ w_ik J_iᵀ [I + α n nᵀ + β (I − n nᵀ)] J_i (+ the joint limits): per pair the normal
+row with stiffness (1 + α) ‖J_iᵀ n‖² and two metric-only rows along J_iᵀ t_1, J_iᵀ t_2 with
+(1 + β) ‖J_iᵀ t‖². The shaped flow is q̇ = M⁻¹ v, computed by the same solve as :class:`casf.CASF`.
 
 What is proven and what is measured. For one active point, a convex obstacle and the
 barrier schedule (α = α0/d): the point's distance rate is ḋ = ‖g‖ m·q̇, and the shaped
@@ -30,6 +33,7 @@ from casf.robots.constraints import RobotConstraints
 from casf.robots.robot import Robot
 from casf.shaping.casf import DEFAULTS, CASF
 
+PULLBACKS = ("normal", "full")
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
 
 
@@ -49,28 +53,39 @@ class PullbackCASF(CASF):
         inflate: inflate obstacles by each link's covering radius (default True).
         nearest: (point, obstacle) pairs per sample that enter the metric (the nearest ones; the
             others only bound the step).
+        pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
+            paper's J_iᵀ M_x,i J_i with its identity; not with ``directional``).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
-                 margin: float = 0.0, gate_width: float = 0.1, tangent_floor: float = 0.25, compile: bool = False):
+                 pullback: str = "normal", margin: float = 0.0, gate_width: float = 0.1, tangent_floor: float = 0.25,
+                 compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
-        constraints = RobotConstraints(robot, fields, points=points, inflate=inflate, nearest=nearest, limits=limits)
+        if pullback not in PULLBACKS:
+            raise ValueError(f"pullback must be one of {PULLBACKS}, got {pullback!r}")
+        if pullback == "full" and directional:
+            raise ValueError("pullback='full' adds metric-only tangent rows, which have no approach to gate: not with directional=True")
         defaults = PULLBACK_DEFAULTS[schedule]
-        pairs, joints = constraints.num_pairs_rows, constraints.num_components - constraints.num_pairs_rows
+        beta_ws = float(defaults["beta"] if beta is None else beta)
+        full = pullback == "full"
+        constraints = RobotConstraints(robot, fields, points=points, inflate=inflate, nearest=nearest, limits=limits,
+                                       identity=1.0 + beta_ws if full else None)
+        pairs, tangents = constraints.num_pairs_rows, constraints.num_tangent_rows
+        joints = constraints.num_components - pairs - tangents
 
-        def per_row(workspace, limit, default_ws, default_limit):
-            ws = float(default_ws if workspace is None else workspace)
-            lim = float(default_limit if limit is None else limit)
-            return torch.tensor([ws] * pairs + [lim] * joints, dtype=torch.float64)
+        def per_row(workspace, tangent, limit):
+            return torch.tensor([float(workspace)] * pairs + [float(tangent)] * tangents + [float(limit)] * joints, dtype=torch.float64)
 
+        ws_kappa = PULLBACK_DEFAULTS["kappa"] if kappa is None else kappa
+        ws_alpha = defaults["alpha"] if alpha is None else alpha
         super().__init__(
             constraints,
-            kappa=per_row(kappa, limit_kappa, PULLBACK_DEFAULTS["kappa"], PULLBACK_DEFAULTS["limit_kappa"]),
-            alpha=per_row(alpha, limit_alpha, defaults["alpha"], defaults["alpha"]),
-            beta=per_row(beta, limit_beta, defaults["beta"], defaults["beta"]),
+            kappa=per_row(ws_kappa, ws_kappa, PULLBACK_DEFAULTS["limit_kappa"] if limit_kappa is None else limit_kappa),
+            alpha=per_row(ws_alpha, 0.0, defaults["alpha"] if limit_alpha is None else limit_alpha),
+            beta=per_row(0.0 if full else beta_ws, 0.0, defaults["beta"] if limit_beta is None else limit_beta),
             schedule=schedule, directional=directional, margin=margin, gate_width=gate_width,
             tangent_floor=tangent_floor, compile=compile,
         )

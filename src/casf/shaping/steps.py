@@ -49,8 +49,12 @@ def step_bound(rows: ConstraintRows, ut: Tensor, vt: Tensor, theta: float, curva
     if rows.rate is not None:
         normal = rows.rate * normal
     approach = torch.where(normal.abs() > tol, normal, torch.zeros_like(normal))
+    if rows.tangent is not None:  # metric-only rows bound nothing
+        approach = torch.where(rows.tangent[:, None], torch.zeros_like(approach), approach)
     speed1 = ut.abs().sum(0)  # ‖u‖₁ (B,)
     quad = rows.curvature * speed1 * speed1 if curvature and rows.curvature is not None else None
+    if quad is not None and rows.tangent is not None:
+        quad = torch.where(rows.tangent[:, None], torch.zeros_like(quad), quad)
     bound = row_step_bounds(rows.d, approach, quad, theta).amin(0)
     if rows.far is not None:
         d_far, lever = rows.far
