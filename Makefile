@@ -17,7 +17,7 @@ STAMP := $(VENV)/.casf-installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q torch==$(TORCH_VERSION)
-	$(PY) -m pip install -q -e '.[bench,sdf,arm,dev]'
+	$(PY) -m pip install -q -e '.[bench,sdf,arm,pusht,dev]'
 	$(PY) -m pip install -q --no-deps robosuite==$(ROBOSUITE_VERSION)
 	touch $(STAMP)
 

@@ -87,6 +87,22 @@ def test_gain_pulls_perturbed_states_back_to_the_demonstration():
     assert gaps[4.0] < 0.1 * 0.01 and gaps[0.0] > 0.8 * 0.01, gaps
 
 
+def test_displaced_observations_teach_the_policy_to_return_to_its_demonstration():
+    """Pushed 0.05 off the line y = 0 — the observed positions too, as after a detour — the policy trained with
+    displaced observations returns within one chunk; the one trained without them stays halfway off (it reads the
+    displaced history as partly its own demonstration)."""
+    gaps = {}
+    for displaced in ((), (0, 1)):
+        config = tiny_config(steps=600, gain=3.0, sigma0=0.4, pred_horizon=11, action_horizon=10, displaced_obs=displaced)
+        policy = trained(config)[1].policy
+        obs = torch.tensor([[[0.30, 0.05], [0.33, 0.05]]])  # the robot's own history, off the line
+        end = policy.predict(obs, obs[:, -1])[:, -1]
+        gaps[displaced] = abs(float(end[0, 1]))
+    assert gaps[(0, 1)] < 0.1 * 0.05 and gaps[()] > 0.3 * 0.05, gaps  # measured 0.0007 vs 0.023
+    with pytest.raises(ValueError, match="displaced_obs must name 2 observation features"):
+        tiny_config(displaced_obs=(0,))
+
+
 def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
     policy = trained(tiny_config())[1].policy
     obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]]), torch.tensor([[0.13, 0.0]])

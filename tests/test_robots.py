@@ -224,3 +224,39 @@ def test_full_pullback_also_slows_sliding_along_the_obstacle_and_normal_does_not
     assert ratios["approach", "normal"] < 0.9 and ratios["approach", "full"] < 0.9
     with pytest.raises(ValueError, match="not with directional"):
         PullbackCASF(panda, [Sphere(centre.tolist(), 0.05)], pullback="full", directional=True)
+
+
+TOY_ARM = """<mujoco model="toy">
+  <worldbody>
+    <body name="base">
+      <joint name="slide" type="slide" axis="1 0 0" range="-0.5 0.5"/>
+      <geom type="box" size="0.05 0.05 0.05" contype="1" conaffinity="1"/>
+      <body name="upper" pos="0 0 0.1">
+        <joint name="shoulder" type="hinge" axis="0 1 0" range="-2 2"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.3" size="0.03" contype="1" conaffinity="1"/>
+        <body name="lower" pos="0 0 0.3" quat="0.9238795 0 0.3826834 0">
+          <joint name="elbow" type="hinge" axis="0 1 0" pos="0 0 0.01"/>
+          <geom type="cylinder" fromto="0 0 0 0 0 0.25" size="0.02" contype="1" conaffinity="1"/>
+          <geom type="sphere" pos="0 0 0.27" size="0.035" contype="1" conaffinity="1"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>"""
+
+
+def test_any_mjcf_loads_with_slides_primitives_and_unlimited_joints(tmp_path):
+    path = tmp_path / "toy.xml"
+    path.write_text(TOY_ARM)
+    toy = Robot.load(path)
+    assert toy.dof == 3 and toy.joint_names == ["slide", "shoulder", "elbow"] and toy.model_path == path
+    assert toy.joint_limits.upper[2] > 1e5  # the elbow is unlimited
+    q = torch.tensor([[0.2, 0.4, -0.7], [0.0, -0.3, 1.2], [0.1, 0.1, 0.1], [0.3, 0.2, 0.5], [-0.2, 0.9, 0.0]], dtype=F64)
+    x, jac = toy.points_and_jacobians(q)  # torch (5 > 4) and MuJoCo paths
+    x_small, jac_small = toy.points_and_jacobians(q[:1])
+    assert torch.allclose(x[:1], x_small, atol=1e-10) and torch.allclose(jac[:1], jac_small, atol=1e-10)
+    auto = torch.autograd.functional.jacobian(lambda z: toy.body_points(z[None])[0], q[0])
+    assert torch.allclose(auto, jac[0], atol=1e-10)
+    assert torch.allclose(jac[0, :, :, 0], torch.tensor([1.0, 0.0, 0.0], dtype=F64).expand(toy.num_points, 3))  # the slide
+    shaper = PullbackCASF(toy, [Sphere([0.3, 0.0, 0.45], 0.05)], schedule="barrier")
+    assert torch.isfinite(shaper(q, torch.randn(5, 3, dtype=F64))).all()

@@ -91,6 +91,63 @@ def cmd_bench_arm_barrier(args) -> None:
         print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='arm-barrier')}")
 
 
+def _pusht_data(args) -> Path:
+    path = args.data or os.environ.get("CASF_PUSHT_ZARR")
+    if not path:
+        raise ValueError("give the PushT demonstrations with --data PATH (or CASF_PUSHT_ZARR); "
+                         "download: https://diffusion-policy.cs.columbia.edu/data/training/pusht.zip")
+    if not Path(path).exists():
+        raise FileNotFoundError(f"PushT data not found: {path}")
+    return Path(path)
+
+
+def cmd_train_pusht(args) -> None:
+    from casf.bench.pusht import pusht_config, train_pusht
+
+    overrides = {k: v for k, v in (("steps", args.steps), ("hidden", args.hidden), ("seed", args.seed)) if v is not None}
+    config = pusht_config(args.obs, **overrides)
+    policy = train_pusht(_pusht_data(args), args.out, config, resume=args.resume, progress=not args.no_progress,
+                         time_budget=args.time_budget)
+    print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")
+
+
+def cmd_bench_pusht(args) -> None:
+    from casf.bench.pusht import SFP_PROTOCOL, PushTProtocol, demo_final_coverage, format_table, load_pusht_policy, run_pusht
+    from casf.bench.report import write_report
+    from casf.data.pusht import load_pusht
+    from casf.envs.pusht import Scenario, crossing_fraction, default_scenario, load_scenario
+    from casf.methods import parse_methods
+
+    policy = load_pusht_policy(args.policy)
+    data = load_pusht(_pusht_data(args))
+    threshold = float(demo_final_coverage(data).min())
+    print(f"success threshold: final coverage > {threshold:.4f} (the lowest final coverage of the {len(data)} demonstrations)")
+    if args.protocol == "sfp":
+        protocol, scenario, name, methods = SFP_PROTOCOL, Scenario(), "none (SFP protocol)", ["none"]
+    else:
+        protocol = PushTProtocol(episodes=args.episodes)
+        name = args.scenario
+        scenario = default_scenario(name) if not name.endswith(".json") else load_scenario(name)
+        methods = parse_methods(args.methods)
+        print(f"scenario {name}: {crossing_fraction(scenario, [s[:, :2] for s in data.states]):.3f} of the demonstrations cross it")
+    if args.episodes and args.protocol == "sfp":
+        protocol = PushTProtocol(first_seed=protocol.first_seed, episodes=args.episodes, max_steps=protocol.max_steps)
+    rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs,
+                               log=lambda line: print(line, file=sys.stderr, flush=True))
+    print(format_table(rows))
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=protocol.first_seed, task='pusht', scenario=scenario.to_dict(), success_coverage=threshold)}")
+    if args.plots:
+        from casf.plots.pusht_figure import plot_pusht_rollouts
+
+        print(f"wrote {plot_pusht_rollouts(episodes, scenario, Path(args.plots) / f'pusht_{Path(name).stem}.png', rows)}")
+    if args.video:
+        from casf.plots.pusht_figure import write_rollout_gifs
+
+        for path in write_rollout_gifs(policy, episodes, scenario, methods, Path(args.plots or "."), name, protocol, threshold):
+            print(f"wrote {path}")
+
+
 def _lasa_setup(args):
     """(protocol, config, cache) from the common LASA arguments."""
     from casf.bench.lasa import LasaProtocol, lasa_config
@@ -104,7 +161,8 @@ def _lasa_setup(args):
         overrides["gain"] = args.gain
     if args.sigma0 is not None:
         overrides["sigma0"] = args.sigma0
-    return LasaProtocol(), lasa_config(**overrides), Path(args.cache)
+    protocol = LasaProtocol(**{k: getattr(args, k) for k in ("observation", "placement", "tuning", "starts") if hasattr(args, k)})
+    return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
 
 def _write_lasa_outputs(args, runs, protocol, config) -> None:
@@ -116,11 +174,29 @@ def _write_lasa_outputs(args, runs, protocol, config) -> None:
     rows = [row for run in runs for row in run.rows]
     print(format_table(rows))
     if args.json:
-        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="lasa", protocol=asdict(protocol), policy=config.to_dict(),
-                            method_params=METHOD_PARAMS, int_violation_dt="10 x the LASA time step of the shape (seconds)")
+        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="lasa", protocol=asdict(protocol),
+                            policy=config.to_dict(), method_params_train_rule=METHOD_PARAMS,
+                            int_violation_dt="10 x the LASA time step of the shape (seconds)")
         print(f"wrote {path}")
     if args.trajectories:
         print(f"wrote {save_trajectories(args.trajectories, runs)}")
+    if args.plots and len(runs) > 1:
+        from casf.plots.lasa_figure import plot_lasa_grid
+
+        print(f"wrote {plot_lasa_grid(runs, Path(args.plots) / 'lasa_grid_casf-barrier.png')}")
+
+
+def _lasa_shapes(text: str | None, default: list[str]) -> list[str]:
+    """Shapes from "a,b", "all" (the 30) or the default; unknown names are a user error."""
+    from casf.data.lasa import SHAPES
+
+    if not text:
+        return default
+    names = list(SHAPES) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = [n for n in names if n not in SHAPES]
+    if unknown:
+        raise ValueError(f"unknown LASA shape {unknown[0]!r}; choose from {', '.join(SHAPES)} or 'all'")
+    return names
 
 
 def cmd_bench_lasa(args) -> None:
@@ -129,7 +205,7 @@ def cmd_bench_lasa(args) -> None:
     from casf.methods import parse_methods
 
     protocol, config, cache = _lasa_setup(args)
-    shapes = args.shapes.split(",") if args.shapes else (["Sshape"] if args.quick else list(PAPER_SHAPES))
+    shapes = _lasa_shapes(args.shapes, ["Sshape"] if args.quick else list(PAPER_SHAPES))
     scenario = load_scenario(args.scenario) if args.scenario else None
     runs = run_lasa(shapes, parse_methods(args.methods), protocol, config, cache, scenario, args.leave_one_out,
                     Path(args.plots) if args.plots else None, progress=not args.no_progress)
@@ -145,7 +221,7 @@ def cmd_bench_lasa_sweep(args) -> None:
     from casf.methods import parse_methods
 
     protocol, config, cache = _lasa_setup(args)
-    shapes = args.shapes.split(",") if args.shapes else list(PAPER_SHAPES)
+    shapes = _lasa_shapes(args.shapes, list(PAPER_SHAPES))
     methods = parse_methods(args.methods or "cbf,casf,casf-barrier,casf-directional")
     rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
     for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
@@ -220,6 +296,10 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=0, help="override the training steps")
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
+    parser.add_argument("--observation", choices=("position-velocity", "position"), default="position-velocity",
+                        help="what the policy observes per step")
+    parser.add_argument("--displaced", action="store_true",
+                        help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -294,13 +374,18 @@ def build_parser() -> argparse.ArgumentParser:
     arm_barrier.set_defaults(func=cmd_bench_arm_barrier)
 
     lasa = bench.add_parser("lasa", help="LASA with obstacles: train an SFP per shape, every method, Table II")
-    lasa.add_argument("--shapes", help="comma-separated LASA shapes (default: the paper's 9; --quick: Sshape)")
+    lasa.add_argument("--shapes", help="comma-separated LASA shapes or 'all' (default: the paper's 9; --quick: Sshape)")
     lasa.add_argument("--methods", help="comma-separated methods (default: all)")
     lasa.add_argument("--scenario", help='JSON {"<Shape>": [{"type": "sphere", "center": [x, y], "radius": r}, ...]}')
     lasa.add_argument("--json", help="write rows, protocol, command, seed and versions here")
     lasa.add_argument("--plots", help="write one figure per shape into this folder")
     lasa.add_argument("--trajectories", help="save every rollout and the ground truth to this .npz")
     lasa.add_argument("--leave-one-out", action="store_true", help="7 folds per shape, each demo held out once")
+    lasa.add_argument("--placement", choices=("demo", "prototype"), default="demo",
+                      help="demo: obstacle on the test demo (ours); prototype: the paper's fixed workspace fractions")
+    lasa.add_argument("--tuning", choices=("train", "per-shape"), default="train",
+                      help="train: one rule from the training demos; per-shape: best setting on the test rollouts (test-set tuning)")
+    lasa.add_argument("--starts", type=int, default=10, help="rollouts per shape: the test start and seeded perturbations (0.05)")
     add_lasa_arguments(lasa)
     lasa.set_defaults(func=cmd_bench_lasa)
 
@@ -310,6 +395,33 @@ def build_parser() -> argparse.ArgumentParser:
     lasa_sweep.add_argument("--json", help="write every candidate's score here")
     add_lasa_arguments(lasa_sweep)
     lasa_sweep.set_defaults(func=cmd_bench_lasa_sweep)
+
+    train = sub.add_parser("train", help="train policies").add_subparsers(dest="task", required=True)
+    train_pusht = train.add_parser("pusht", help="an SFP on the PushT demonstrations (resumable)")
+    train_pusht.add_argument("--obs", choices=("state",), default="state")
+    train_pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR)")
+    train_pusht.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
+    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000)")
+    train_pusht.add_argument("--hidden", type=int)
+    train_pusht.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
+    train_pusht.add_argument("--resume", action="store_true", help="continue from --out/train_state.safetensors")
+    train_pusht.add_argument("--seed", type=int)
+    train_pusht.add_argument("--no-progress", action="store_true")
+    train_pusht.set_defaults(func=cmd_train_pusht)
+
+    pusht = bench.add_parser("pusht", help="PushT with obstacles / bounds: every method, the paper's Table I")
+    pusht.add_argument("--obs", choices=("state",), default="state")
+    pusht.add_argument("--policy", required=True, help="a trained policy (folder or .safetensors)")
+    pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR): the success threshold")
+    pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
+                       help="table1: seeds 100000+, 300 steps, a scenario; sfp: no obstacle, seeds 500-599, 200 steps")
+    pusht.add_argument("--episodes", type=int, default=50)
+    pusht.add_argument("--methods", help="comma-separated (default: all)")
+    pusht.add_argument("--scenario", default="prototype", help="prototype, circle, box, bounds, circle_bounds, or a JSON file")
+    pusht.add_argument("--json")
+    pusht.add_argument("--plots", help="folder for the rollout figure (and GIFs with --video)")
+    pusht.add_argument("--video", action="store_true", help="a GIF of the first episode per method")
+    pusht.set_defaults(func=cmd_bench_pusht)
 
     fit = sub.add_parser("fit-sdf", help="fit a neural SDF to a mesh, a point cloud (.npz: points, normals) or scene:<name>")
     fit.add_argument("source", help="mesh file (stl/obj/ply/off), point cloud .npz, or scene:sphere|vase|box|torus|link|u-shape")

@@ -2,10 +2,17 @@
 
 Protocol (REFERENCE §4): positions min–max normalised per shape to [−1, 1], every
 10th sample kept (101 per demonstration, Δt = 10 × the LASA time step); train on
-demonstrations 0–5, test from the start of demonstration 6; one circular obstacle
-of radius 0.3 centred on demonstration 6 at half its arc length (or a scenario
-file); closed-loop rollouts for 1.2 × the demonstration's length, stopped at the
-goal. The robot is a point that reaches each commanded position.
+demonstrations 0–5, test from the start of demonstration 6 and from ``starts − 1``
+seeded perturbations of it (σ = 0.05); one circular obstacle of radius 0.3 — centred
+on demonstration 6 at half its arc length (``placement="demo"``, ours) or at the
+public prototype's fixed fractions of the workspace (``placement="prototype"``, the
+paper's) — or a scenario file; closed-loop rollouts for 1.2 × the demonstration's
+length, stopped at the goal. The robot is a point that reaches each commanded position.
+
+Method parameters: one rule for all shapes, chosen on the training demonstrations
+(``tuning="train"``, :data:`METHOD_PARAMS`), or per shape by the best masked F.D. of the
+test rollouts with zero violation over each method's grid (``tuning="per-shape"``: tuning
+on the test set, as the paper appears to do; labelled so in every row).
 """
 
 from __future__ import annotations
@@ -31,6 +38,24 @@ from casf.methods import make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, save_policy, train_policy
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
+DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
+OBSERVATIONS = ("position-velocity", "position")
+PLACEMENTS = ("demo", "prototype")
+TUNINGS = ("train", "per-shape")
+# The public prototype's obstacle placement: centre (−1 + 2 fx, 1 − 2 fy) in the normalised frame, radius 0.3.
+PROTOTYPE_FRACTIONS = {
+    "Khamesh": (0.6, 0.5), "NShape": (0.25, 0.2), "PShape": (0.25, 0.2), "RShape": (0.25, 0.2),
+    **{s: (0.35, 0.5) for s in ("Sshape", "Line", "WShape", "Sine", "Worm", "Zshape")},
+    **{s: (0.3, 0.75) for s in ("Saeghe", "Snake", "heee")},
+    "Trapezoid": (0.3, 0.15), "BendedLine": (0.15, 0.15), "DoubleBendedLine": (0.15, 0.75),
+}
+# The grids of per-shape tuning: the prototype's for CBF γ and CASF α, six values of α0 for the barrier schedules.
+TUNING_GRIDS = {
+    "cbf": [{"gamma": g} for g in (0.5, 1.0, 5.0, 10.0, 20.0, 50.0)],
+    "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
+    "casf-barrier": [{"kappa": 20.0, "alpha": a, "beta": 0.0} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
+    "casf-directional": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
+}
 
 
 @dataclass(frozen=True)
@@ -44,6 +69,20 @@ class LasaProtocol:
     budget_factor: float = 1.2
     goal_tolerance: float = 0.05
     clear_margin: float = 0.02  # δ of the masked Fréchet distance
+    observation: str = "position-velocity"  # what the policy sees per step: (x, ẋ) or x alone
+    placement: str = "demo"  # "demo": on the test demonstration; "prototype": the paper's fixed fractions
+    starts: int = 10  # rollouts per shape: the test start and starts − 1 seeded perturbations of it
+    start_noise: float = 0.05
+    early_fraction: float = 0.9  # the prototype rejects rollouts at the goal before this fraction of the GT length
+    tuning: str = "train"  # "train": METHOD_PARAMS; "per-shape": the best zero-violation setting on the test rollouts
+
+    def __post_init__(self):
+        choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
+        for name, allowed in choices.items():
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"LASA {name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.starts < 1:
+            raise ValueError(f"starts must be >= 1, got {self.starts}")
 
 
 # One rule for all shapes, chosen by `casf bench lasa-sweep` on the training demonstrations (0–5) of the
@@ -58,22 +97,42 @@ METHOD_PARAMS: dict[str, dict] = {
 }
 
 
-def lasa_config(**overrides) -> SFPConfig:
-    """The default SFP for one LASA shape: obs = (x, ẋ) × 2, chunks of 16 positions, 8 executed."""
-    base = dict(obs_dim=4, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=3, steps=2000,
-                batch_size=256, lr=1e-3, warmup_steps=100)
+def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:
+    """The default SFP for one LASA shape: obs = (x, ẋ) (or x) × 2, chunks of 16 positions, 8 executed.
+
+    ``displaced``: train with the positions in the observations displaced by the flow's initial
+    offset (:class:`casf.policy.SFPConfig`). It makes a toy policy return to its line within a
+    chunk (test), but on LASA it made tracking and recovery worse (σ0 = 0.1: held-out Fréchet
+    ≤ 0.1 on 1 of 9 shapes instead of 4; barrier masked F.D. 0.944 instead of 0.421), so it is off.
+    """
+    protocol = protocol or LasaProtocol()
+    base = dict(obs_dim=2 if protocol.observation == "position" else 4, action_dim=2, obs_horizon=2, pred_horizon=16,
+                action_horizon=8, hidden=256, depth=3, steps=2000, batch_size=256, lr=1e-3, warmup_steps=100,
+                displaced_obs=(0, 1) if displaced else (), sigma0=DISPLACED_SIGMA0 if displaced else 0.05)
     return SFPConfig(**{**base, **overrides})
 
 
-def episodes(shape: LasaShape, demos: Sequence[int]) -> tuple[list[Tensor], list[Tensor]]:
-    """Observations [x, ẋ] (T, 4) and actions = positions (T, 2), float32, for the given demonstrations."""
-    return [position_velocity(shape.demos[i], shape.dt).float() for i in demos], [shape.demos[i].float() for i in demos]
+def observe(positions: Tensor, previous: Tensor, dt: float, observation: str) -> Tensor:
+    """One observation per row: [x, (x − x_prev)/dt] or x; positions, previous (..., 2)."""
+    if observation == "position":
+        return positions
+    return torch.cat([positions, (positions - previous) / dt], dim=-1)
+
+
+def episodes(shape: LasaShape, demos: Sequence[int], observation: str = "position-velocity") -> tuple[list[Tensor], list[Tensor]]:
+    """Observations ([x, ẋ] (T, 4) or x (T, 2)) and actions = positions (T, 2), float32, for the given demonstrations."""
+    if observation not in OBSERVATIONS:
+        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
+    actions = [shape.demos[i].float() for i in demos]
+    if observation == "position":
+        return [a.clone() for a in actions], actions
+    return [position_velocity(shape.demos[i], shape.dt).float() for i in demos], actions
 
 
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
     """Where the policy for (shape, data protocol, config) is cached: a hash of everything that defines it."""
     key = json.dumps({"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos,
-                      "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
+                      "observation": protocol.observation, "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
 
@@ -84,7 +143,7 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
     if path.is_file():
         return load_policy(path)
     torch.manual_seed(config.seed)
-    obs, actions = episodes(shape, protocol.train_demos)
+    obs, actions = episodes(shape, protocol.train_demos, protocol.observation)
     policy = StreamingFlowPolicy(config)
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
     data = make_windows(obs, actions, config.obs_horizon, config.pred_horizon)
@@ -95,9 +154,22 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
 
 
 def default_obstacles(shape: LasaShape, protocol: LasaProtocol) -> list[dict]:
-    """One sphere of radius ``obstacle_radius`` centred on the test demonstration at half its arc length."""
-    centre = arc_length_resample(shape.demos[protocol.test_demo].numpy(), 201)[100]
+    """One sphere of radius ``obstacle_radius``: on the test demonstration at half its arc length ("demo"), or at
+    (−1 + 2 fx, 1 − 2 fy) with the prototype's fractions for the shape, (0.5, 0.5) for the rest ("prototype")."""
+    if protocol.placement == "prototype":
+        fx, fy = PROTOTYPE_FRACTIONS.get(shape.name, (0.5, 0.5))
+        centre = np.array([-1.0 + 2.0 * fx, 1.0 - 2.0 * fy])
+    else:
+        centre = arc_length_resample(shape.demos[protocol.test_demo].numpy(), 201)[100]
     return [{"type": "sphere", "center": centre.tolist(), "radius": protocol.obstacle_radius}]
+
+
+def perturbed_starts(shape: LasaShape, protocol: LasaProtocol, seed: int = 0) -> Tensor:
+    """(S, 2): the test demonstration's start, then S − 1 perturbations of it by N(0, start_noise²), seeded."""
+    start = shape.demos[protocol.test_demo][0].float()
+    g = torch.Generator().manual_seed(seed)
+    noise = protocol.start_noise * torch.randn(protocol.starts - 1, 2, generator=g)
+    return torch.cat([start[None], start + noise])
 
 
 def load_scenario(path: str | Path) -> dict[str, list[dict]]:
@@ -115,11 +187,11 @@ def load_scenario(path: str | Path) -> dict[str, list[dict]]:
 
 
 def rollout(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, starts: Tensor, dt: float, steps: int,
-            goal: Tensor, tolerance: float) -> Tensor:
+            goal: Tensor, tolerance: float, observation: str = "position-velocity") -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
 
-    Each step observes (x, ẋ) with ẋ the backward difference of executed positions,
-    and executes the policy's (shaped) next position; a rollout within ``tolerance``
+    Each step observes (x, ẋ) with ẋ the backward difference of executed positions (or x
+    alone), and executes the policy's (shaped) next position; a rollout within ``tolerance``
     of the goal stops there.
     """
     policy.reset()
@@ -127,7 +199,7 @@ def rollout(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, star
     path = [pos]
     with single_thread():
         for _ in range(steps):
-            action = policy.act(torch.cat([pos, (pos - prev) / dt], dim=-1), pos, handler)
+            action = policy.act(observe(pos, prev, dt, observation), pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
             prev, pos = pos, done * pos + (1.0 - done) * action
             path.append(pos)
@@ -171,7 +243,7 @@ def trajectory_metrics(path: np.ndarray, unshaped: np.ndarray, truth: np.ndarray
 
 @dataclass
 class ShapeRun:
-    """What one shape's evaluation produced: rows, paths per method, and the scene for figures."""
+    """What one shape's evaluation produced: rows, paths per method (T, S, 2), and the scene for figures."""
 
     rows: list[dict]
     paths: dict[str, np.ndarray]
@@ -179,11 +251,42 @@ class ShapeRun:
     shape: LasaShape
     specs: list[dict]
     policy: StreamingFlowPolicy
+    params: dict[str, dict]
+
+
+def _evaluate(paths: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance, goal: np.ndarray, dt: float,
+              protocol: LasaProtocol) -> dict:
+    """Metrics of S rollouts (T, S, 2), each against the unshaped rollout from its start: means, spreads, worst cases."""
+    per = [trajectory_metrics(paths[:, s], unshaped[:, s], truth, clearance, goal, dt, protocol) for s in range(paths.shape[1])]
+    truth_length = float(np.linalg.norm(np.diff(truth, axis=0), axis=1).sum())
+    early = 0
+    for s, m in enumerate(per):
+        travelled = np.linalg.norm(np.diff(paths[:, s], axis=0), axis=1).sum()
+        early += int(m["goal_distance"] <= protocol.goal_tolerance and travelled < protocol.early_fraction * truth_length)
+    mean = lambda key: float(np.nanmean([m[key] for m in per])) if not all(np.isnan(m[key]) for m in per) else float("nan")  # noqa: E731
+    return {
+        "masked_frechet": mean("masked_frechet"), "masked_frechet_std": float(np.nanstd([m["masked_frechet"] for m in per])),
+        "masked_frechet_gt": mean("masked_frechet_gt"), "frechet_gt": mean("frechet_gt"),
+        "frechet_gt_first_start": per[0]["frechet_gt"], "masked_frechet_first_start": per[0]["masked_frechet"],
+        "mpd": max(m["mpd"] for m in per), "int_violation": mean("int_violation"),
+        "min_clearance": min(m["min_clearance"] for m in per), "goal_distance": mean("goal_distance"),
+        "success": float(np.mean([m["success"] for m in per])), "starts": len(per), "early_at_goal": early,
+    }
+
+
+def _tune(method: str, evaluate: Callable[[dict], dict]) -> tuple[dict, dict]:
+    """The grid setting with zero violation on every start and the lowest mean masked F.D. (if none is safe, the
+    lowest M.P.D.): (params, metrics)."""
+    results = [(params, evaluate(params)) for params in TUNING_GRIDS[method]]
+    safe = [r for r in results if r[1]["mpd"] == 0.0]
+    if safe:
+        return min(safe, key=lambda r: (np.nan_to_num(r[1]["masked_frechet"], nan=np.inf)))
+    return min(results, key=lambda r: r[1]["mpd"])
 
 
 def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config: SFPConfig, cache: Path,
               specs: list[dict] | None = None, params: dict[str, dict] | None = None, progress: bool = True) -> ShapeRun:
-    """Train (or load) the shape's policy and evaluate every method from the test demonstration's start."""
+    """Train (or load) the shape's policy and evaluate every method from the test starts."""
     shape = load_lasa(name, protocol.downsample)
     policy = trained_policy(shape, protocol, config, cache, progress)
     specs = specs if specs is not None else default_obstacles(shape, protocol)
@@ -191,16 +294,33 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
     clearance = clearance_function(obstacles)
 
     truth = shape.demos[protocol.test_demo].numpy()
-    start, goal = shape.demos[protocol.test_demo][:1].float(), shape.demos[protocol.test_demo][-1].float()
+    starts, goal = perturbed_starts(shape, protocol, config.seed), shape.demos[protocol.test_demo][-1].float()
     steps = int(round(protocol.budget_factor * len(truth)))
-    params = {**METHOD_PARAMS, **(params or {})}
-    paths = {}
-    for method in ["none", *[m for m in methods if m != "none"]]:
-        handler = make_handler(method, obstacles, **params[method]).float()
-        paths[method] = rollout(policy, handler, start, shape.dt, steps, goal, protocol.goal_tolerance)[:, 0].numpy()
-    rows = [{"task": name, "method": m, **trajectory_metrics(paths[m], paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)}
-            for m in methods]
-    return ShapeRun(rows, paths, truth, shape, specs, policy)
+    run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
+                                  protocol.observation).numpy()
+    paths = {"none": run(None)}
+    evaluate = lambda p: _evaluate(p, paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)  # noqa: E731
+    crosses = bool(clearance(truth).min() < 0.0)
+    chosen = {**METHOD_PARAMS, **(params or {})}
+    rows = []
+    for method in methods:
+        if protocol.tuning == "per-shape" and method in TUNING_GRIDS:
+            tuned = {}
+
+            def score(p, method=method):
+                tuned[json.dumps(p, sort_keys=True)] = path = run(make_handler(method, obstacles, **p).float())
+                return evaluate(path)
+
+            chosen[method], metrics = _tune(method, score)
+            paths[method] = tuned[json.dumps(chosen[method], sort_keys=True)]
+        else:
+            if method != "none":
+                paths[method] = run(make_handler(method, obstacles, **chosen[method]).float())
+            metrics = evaluate(paths[method])
+        tuning = "per-shape (tuned on the test set)" if protocol.tuning == "per-shape" and method in TUNING_GRIDS else "train"
+        rows.append({"task": name, "method": method, **metrics, "params": chosen[method], "tuning": tuning,
+                     "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
+    return ShapeRun(rows, paths, truth, shape, specs, policy, chosen)
 
 
 TABLE_METRICS = (
@@ -210,14 +330,18 @@ TABLE_METRICS = (
     ("int_violation", "IntViolation (Δt = 10 × LASA dt, s)"),
     ("min_clearance", "min clearance"),
     ("goal_distance", "final distance to goal"),
-    ("success", "success"),
+    ("success", "success rate over the starts"),
+    ("masked_frechet_std", "masked F.D. vs unshaped, std over the starts"),
+    ("frechet_gt", "Fréchet to the held-out demo, unshaped row = tracking without shaping"),
+    ("early_at_goal", "rollouts at the goal before 0.9 x the demo's length (the prototype rejects them)"),
 )
 
 
 def format_table(rows: list[dict]) -> str:
     """The paper's Table II layout: one block per metric, a row per method, a column per shape (and the mean).
 
-    Several rows of one (shape, method) — leave-one-out folds — are averaged.
+    Several rows of one (shape, method) — leave-one-out folds — are averaged. Cells are means over the
+    rollouts from every start, except M.P.D. and min clearance (the worst start).
     """
     shapes = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -265,6 +389,6 @@ def run_lasa(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtoc
                 row["test_demo"] = test
             runs.append(run)
             if plots is not None and test == folds[0]:
-                log(f"wrote {plot_lasa_shape(run, plots / f'lasa_{name}.png', METHOD_PARAMS)}")
+                log(f"wrote {plot_lasa_shape(run, plots / f'lasa_{name}.png')}")
             log(f"{name} (test demo {test}): " + ", ".join(f"{r['method']} mFD {r['masked_frechet']:.3f} MPD {r['mpd']:.3f}" for r in run.rows))
     return runs

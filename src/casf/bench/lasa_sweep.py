@@ -48,7 +48,8 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         starts = torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float()
         goal = shape.demos[protocol.train_demos[0]][-1].float()
         steps = int(round(protocol.budget_factor * len(shape.demos[0])))
-        run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance).numpy()  # noqa: E731
+        run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
+                                      protocol.observation).numpy()
         unshaped = run(None)
         for method in methods:
             for index, params in enumerate(grid[method]):

@@ -37,12 +37,12 @@ def policy_field(policy: StreamingFlowPolicy, demos: list[Tensor], dt: float):
     return nominal
 
 
-def plot_lasa_shape(run, out: str | Path, params: dict[str, dict], resolution: int = 45) -> Path:
-    """Write the figure of one :class:`~casf.bench.lasa.ShapeRun` to ``out``."""
+def plot_lasa_shape(run, out: str | Path, resolution: int = 45) -> Path:
+    """Write the figure of one :class:`~casf.bench.lasa.ShapeRun` to ``out`` (the first start bold, the others thin)."""
     methods = [r["method"] for r in run.rows]
     obstacles = [field_from_spec(s) for s in run.specs]
     stack = FieldStack(obstacles)
-    everything = torch.cat([torch.as_tensor(p) for p in [run.truth, *run.paths.values()]])
+    everything = torch.cat([torch.as_tensor(p).reshape(-1, 2) for p in [run.truth, *run.paths.values()]])
     lo, hi = everything.min(0).values - 0.25, everything.max(0).values + 0.25
     extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
     nominal = policy_field(run.policy, run.shape.demos, run.shape.dt)
@@ -51,26 +51,58 @@ def plot_lasa_shape(run, out: str | Path, params: dict[str, dict], resolution: i
     fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.3 * rows), squeeze=False, constrained_layout=True)
     image = None
     for ax, method in zip(axes.flat, methods):
-        handler = make_handler(method, obstacles, **params.get(method, {}))
+        handler = make_handler(method, obstacles, **run.params.get(method, {}))
         image = draw_shaped_field(ax, handler, nominal, extent, resolution)
         draw_obstacles(ax, stack, extent)
         for demo in run.shape.demos:
             ax.plot(demo[:, 0], demo[:, 1], color="0.75", linewidth=0.6, zorder=2)
         ax.plot(run.truth[:, 0], run.truth[:, 1], color="k", linewidth=1.0, label="test demo", zorder=2)
-        ax.plot(run.paths["none"][:, 0], run.paths["none"][:, 1], "--", color="tab:orange", linewidth=1.4, label="unshaped SFP", zorder=4)
+        ax.plot(run.paths["none"][:, 0, 0], run.paths["none"][:, 0, 1], "--", color="tab:orange", linewidth=1.4,
+                label="unshaped SFP", zorder=4)
         path = run.paths[method]
-        ax.plot(path[:, 0], path[:, 1], color="tab:cyan", linewidth=2.0, label=method, zorder=5)
-        ax.plot(*path[0], "o", color="tab:cyan", zorder=6)
+        ax.plot(path[:, 1:, 0], path[:, 1:, 1], color="tab:cyan", linewidth=0.6, alpha=0.6, zorder=5)
+        ax.plot(path[:, 0, 0], path[:, 0, 1], color="tab:cyan", linewidth=2.0, label=method, zorder=5)
+        ax.plot(*path[0, 0], "o", color="tab:cyan", zorder=6)
         row = next(r for r in run.rows if r["method"] == method)
-        ax.set(title=f"{method}: mFD {row['masked_frechet']:.3f}, MPD {row['mpd']:.3f}", xlim=extent[:2], ylim=extent[2:],
+        ax.set(title=f"{method}: mFD {row['masked_frechet']:.3f}±{row['masked_frechet_std']:.3f}, MPD {row['mpd']:.3f}",
+               xlim=extent[:2], ylim=extent[2:],
                aspect="equal", xticks=[], yticks=[])
     for ax in list(axes.flat)[len(methods):]:
         ax.set_visible(False)
     axes.flat[0].legend(loc="lower left", fontsize=7)
     fig.colorbar(image, ax=axes, shrink=0.6, label="correction ‖ṽ − v‖ of the policy field at t = 0")
-    fig.suptitle(f"LASA {run.shape.name}: policy field shaped by each method, closed-loop rollouts")
+    fig.suptitle(f"LASA {run.shape.name}: policy field shaped by each method, closed-loop rollouts from "
+                 f"{run.paths['none'].shape[1]} starts")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return out
+
+
+def plot_lasa_grid(runs, out: str | Path, method: str = "casf-barrier", cols: int = 6) -> Path:
+    """One small panel per shape: demonstrations, obstacle, unshaped rollout (first start) and ``method`` from every start."""
+    cols = min(cols, len(runs))
+    rows = -(-len(runs) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.6 * rows), squeeze=False, constrained_layout=True)
+    for ax, run in zip(axes.flat, runs):
+        stack = FieldStack([field_from_spec(s) for s in run.specs])
+        extent = (-1.3, 1.3, -1.3, 1.3)
+        draw_obstacles(ax, stack, extent, resolution=120)
+        for demo in run.shape.demos:
+            ax.plot(demo[:, 0], demo[:, 1], color="0.75", linewidth=0.5)
+        ax.plot(run.paths["none"][:, 0, 0], run.paths["none"][:, 0, 1], "--", color="tab:orange", linewidth=1.0)
+        if method in run.paths:
+            path = run.paths[method]
+            ax.plot(path[..., 0], path[..., 1], color="tab:cyan", linewidth=0.7)
+            row = next(r for r in run.rows if r["method"] == method)
+            ax.set_title(f"{run.shape.name}: mFD {row['masked_frechet']:.2f}, ok {row['success']:.0%}", fontsize=8)
+        ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal", xticks=[], yticks=[])
+    for ax in list(axes.flat)[len(runs):]:
+        ax.set_visible(False)
+    fig.suptitle(f"LASA: {method} from every start (cyan), unshaped SFP (orange), demonstrations (grey)")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=90)
     plt.close(fig)
     return out

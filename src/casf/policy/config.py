@@ -18,6 +18,12 @@ class SFPConfig:
 
     Conditional stabilising flow around a chunk ξ: a(0) ~ N(ξ(0), σ0² I),
     v_ξ(a, t) = ξ̇(t) − k (a − ξ(t)); ``gain`` is k, ``sigma0`` is σ0.
+
+    ``displaced_obs`` lists the observation features that *are* the current action (the
+    positions of a point robot, the joints of an arm), in the action's order. Training then
+    shifts them, in every history step, by the flow's own initial offset a(0) − ξ(0) = σ0 ε:
+    the network sees itself displaced from the demonstration and learns the flow that returns
+    (at rate k) — what a policy needs after a constraint has pushed it off its path.
     """
 
     obs_dim: int
@@ -27,6 +33,7 @@ class SFPConfig:
     action_horizon: int = 8
     gain: float = 2.0
     sigma0: float = 0.05
+    displaced_obs: tuple[int, ...] = ()
     # network
     hidden: int = 256
     depth: int = 4
@@ -64,6 +71,10 @@ class SFPConfig:
                 raise ValueError(f"SFPConfig.{name} must be > 0, got {getattr(self, name)}")
         if not 0.0 <= self.ema_max_decay < 1.0:
             raise ValueError(f"SFPConfig.ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
+        self.displaced_obs = tuple(int(i) for i in self.displaced_obs)
+        if self.displaced_obs and (len(self.displaced_obs) != self.action_dim or not all(0 <= i < self.obs_dim for i in self.displaced_obs)):
+            raise ValueError(f"SFPConfig.displaced_obs must name {self.action_dim} observation features in [0, {self.obs_dim}) "
+                             f"(one per action dimension), got {self.displaced_obs}")
         if self.integrator not in STEPPERS:
             raise ValueError(f"SFPConfig.integrator must be one of {sorted(STEPPERS)}, got {self.integrator!r}")
 

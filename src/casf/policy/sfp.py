@@ -67,16 +67,19 @@ class StreamingFlowPolicy(nn.Module):
 
         ``batch["obs"]`` (B, T_o, O) and ``batch["action"]`` (B, T_p, D), unnormalised.
         t ~ U[0, 1), ε ~ N(0, I), a = ξ(t) + σ0 e^{−kt} ε, u = ξ̇(t) − k σ0 e^{−kt} ε,
-        built here, batched on the batch's device.
+        built here, batched on the batch's device. With ``config.displaced_obs`` the observed
+        actions are shifted by the same σ0 ε (in physical units), see :class:`SFPConfig`.
         """
         obs, chunk = self._check_batch(batch)
-        obs_n = self.obs_normalizer.normalize(obs)
         chunk_n = self.action_normalizer.normalize(chunk)
         b = chunk.shape[0]
         t = torch.rand(b, generator=generator, device=chunk.device, dtype=chunk.dtype)
         noise = torch.randn(b, chunk.shape[-1], generator=generator, device=chunk.device, dtype=chunk.dtype)
         a, target = stabilising_flow_sample(chunk_n, t, noise, self.config.gain, self.config.sigma0)
-        return nn.functional.mse_loss(self.net(a, t, obs_n), target)
+        if self.config.displaced_obs:  # observe the displacement a(0) − ξ(0) the flow starts from
+            shift = self.config.sigma0 * noise * self.action_normalizer.scale(chunk)  # (B, D), physical units
+            obs = obs.index_add(-1, torch.tensor(self.config.displaced_obs, device=obs.device), shift.unsqueeze(1).expand(-1, obs.shape[1], -1))
+        return nn.functional.mse_loss(self.net(a, t, self.obs_normalizer.normalize(obs)), target)
 
     def _check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         c = self.config

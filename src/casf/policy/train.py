@@ -91,6 +91,7 @@ def train_policy(
     progress: bool = True,
     save_every: int = 0,
     stop_after: int | None = None,
+    time_budget: float | None = None,
     notes: dict | None = None,
 ) -> TrainResult:
     """Train ``policy`` (normalisers already fitted) on windows data["obs"] (N, T_o, O), data["action"] (N, T_p, D).
@@ -98,10 +99,14 @@ def train_policy(
     With ``out``, writes ``out/policy.safetensors`` (+ .json; EMA weights) and
     ``out/train_state.safetensors`` (+ .json) at the end and every ``save_every`` steps;
     ``resume=True`` continues from ``out/train_state`` when it exists. ``stop_after``
-    ends this call after that many steps (a time-limited job), checkpointing first.
+    ends this call after that many steps, ``time_budget`` after that many seconds (a
+    time-limited job; the learning-rate schedule still runs to ``config.steps``, so a
+    resumed run continues it), checkpointing first.
     """
     cfg = policy.config
     rank, world = _distributed()
+    if time_budget is not None and world > 1:
+        raise ValueError("time_budget is for single-process training (ranks would stop at different steps)")
     device = next(policy.parameters()).device
     obs, action = data["obs"].to(device), data["action"].to(device)
     n = obs.shape[0]
@@ -145,6 +150,8 @@ def train_policy(
         bar.update(1)
         if step % 25 == 0 or step == cfg.steps:
             bar.set_postfix(loss=f"{sum(losses[-25:]) / len(losses[-25:]):.4f}")
+        if time_budget is not None and time.perf_counter() - began > time_budget:
+            end = step  # out of time: checkpoint below and return
         if out is not None and rank == 0 and (step == end or (save_every and step % save_every == 0)):
             _save(out, policy, ema, opt, step, losses, notes)
     bar.close()

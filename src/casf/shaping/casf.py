@@ -183,10 +183,10 @@ class CASF(ConstraintHandler):
         bound of :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
         Checked rows (non-convex components; a robot's body points) are re-evaluated at x⁺: where
         one ends below d − θ d⁺ (for d > 0: more than the fraction θ of its clearance lost;
-        inside: deeper), h falls back to the curvature bound where the rows have one (provable),
-        else is halved, at most ``MAX_HALVINGS`` times, then 0 (the sample holds its state,
-        which is safe). Each check costs one evaluation of the checked distances. Paper
-        schedule: the plain step h = dt.
+        inside: deeper), h is halved — never below the proven curvature bound where the rows
+        have one (a step at that bound is kept unchecked) — at most ``MAX_HALVINGS`` times, then
+        0 (the sample holds its state, which is safe). Each check costs one evaluation of the
+        checked distances. Paper schedule: the plain step h = dt.
         """
         dt = self._step_lengths(x, v, dt).reshape(-1)
         xt, vt = _batch_last(x), _batch_last(v)

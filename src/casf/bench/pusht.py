@@ -1,0 +1,234 @@
+"""PushT with obstacles and workspace bounds: streaming flow policies, every handler, the paper's Table I.
+
+Data: the 206 Diffusion-Policy demonstrations. Observation per step: agent x, y, block x, y, θ
+(state) — history 2; actions: target agent positions (pixels). A chunk is the current agent
+position followed by the next 15 commanded positions, so the flow starts where the agent is
+(ξ(0) = a(0) at run time); 8 of them are executed, then the policy replans (receding horizon).
+
+Protocols (:class:`PushTProtocol`):
+- with obstacles (the paper's Table I): 50 episodes, seeds 100000–100049, 300 steps; success =
+  final coverage above the lowest final coverage of the demonstration set (the paper's
+  definition, measured from the data with the environment's coverage); beside it the
+  Diffusion-Policy score (mean of the per-episode max reward), the coverage at the last step,
+  the agent's path length, obstacle contacts (control steps per episode touching an obstacle or
+  outside the bounds, from pymunk's collision callbacks) and steps to success;
+- without obstacles, the SFP reference's: seeds 500–599, 200 steps, average score.
+
+Handlers act in pixels (the policy's physical action units) on the scenario's fields for the
+agent's centre (obstacles inflated by the agent's 15 px radius, bounds shrunk by it). Their
+parameters are set in the policy's normalised action units and converted with the action
+normaliser's half range s: κ / s², barrier α0 · s, projection margin · s (γ and the paper's α
+are scale-free).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from casf.bench.lasa import METHOD_PARAMS as LASA_RULE
+from casf.data.pusht import PushTData, load_pusht
+from casf.envs.pusht import PushTObstacleEnv, Scenario, pixel_fields
+from casf.handler import ConstraintHandler
+from casf.methods import make_handler
+from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
+
+OBSERVATIONS = ("state",)
+# In normalised action units (the policy's [−1, 1] frame), converted to pixels by :func:`pixel_params`: the one
+# rule `casf bench lasa-sweep` chose on LASA's training demonstrations — never on PushT's test seeds.
+METHOD_PARAMS: dict[str, dict] = LASA_RULE
+SCALES = {"kappa": -2, "margin": 1}  # the power of s each parameter carries (barrier α0 handled below)
+
+
+@dataclass(frozen=True)
+class PushTProtocol:
+    """An evaluation protocol: seeds, episode count and length, and what success means."""
+
+    first_seed: int = 100_000
+    episodes: int = 50
+    max_steps: int = 300
+
+
+SFP_PROTOCOL = PushTProtocol(first_seed=500, episodes=100, max_steps=200)
+
+
+def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
+    """The SFP for PushT: 2 observations of (agent xy, block xy, θ), chunks of 16 positions, 8 executed.
+
+    (``displaced_obs`` is off: on LASA it made tracking and recovery worse.)
+    """
+    if obs not in OBSERVATIONS:
+        raise ValueError(f"obs must be one of {OBSERVATIONS}, got {obs!r}")
+    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=512, depth=4, steps=20_000,
+                batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
+    return SFPConfig(**{**base, **overrides})
+
+
+def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int) -> dict[str, Tensor]:
+    """Training windows: obs (N, T_o, 5) states, action (N, T_p, 2) = [agent position_i, a_i, …, a_{i+T_p−2}].
+
+    The history repeats the first state before an episode's start; chunks repeat the last action after its end.
+    """
+    obs, act = [], []
+    for states, actions in zip(data.states, data.actions):
+        t = states.shape[0]
+        steps = torch.arange(t)
+        obs.append(states[(steps[:, None] + torch.arange(1 - obs_horizon, 1)).clamp(min=0)])
+        future = actions[(steps[:, None] + torch.arange(pred_horizon - 1)).clamp(max=t - 1)]  # (T, T_p − 1, 2)
+        act.append(torch.cat([states[:, None, :2], future], dim=1))
+    return {"obs": torch.cat(obs).float(), "action": torch.cat(act).float()}
+
+
+def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,
+                time_budget: float | None = None, save_every: int = 1000) -> StreamingFlowPolicy:
+    """Train (or continue) an SFP-state on the demonstrations; checkpoints in ``out`` (resumable)."""
+    data = load_pusht(data_path)
+    windows = pusht_windows(data, config.obs_horizon, config.pred_horizon)
+    torch.manual_seed(config.seed)
+    policy = StreamingFlowPolicy(config)
+    policy.fit_normalizers(torch.cat(data.states).float(), torch.cat(data.actions).float())
+    result = train_policy(policy, windows, out, resume=resume, progress=progress, time_budget=time_budget, save_every=save_every,
+                          notes={"task": "pusht", "obs": "state", "data": str(data_path)})
+    return result.policy
+
+
+def demo_final_coverage(data: PushTData) -> np.ndarray:
+    """The environment's coverage of every demonstration's final state (E,): the paper's success threshold is the minimum."""
+    env = PushTObstacleEnv()
+    coverage = []
+    for states in data.states:
+        env.reset(state=states[-1].numpy())
+        coverage.append(env.coverage())
+    env.close()
+    return np.array(coverage)
+
+
+def pixel_params(method: str, params: dict, scale: float) -> dict:
+    """Parameters from normalised action units to pixels (s = the action normaliser's mean half range)."""
+    out = dict(params)
+    for key, power in SCALES.items():
+        if key in out:
+            out[key] = out[key] * scale**power
+    if method in ("casf-barrier", "casf-directional") and "alpha" in out:
+        out["alpha"] = out["alpha"] * scale  # α0 is a length
+    return out
+
+
+def pusht_handler(method: str, scenario: Scenario, policy: StreamingFlowPolicy, params: dict | None = None) -> ConstraintHandler:
+    """The method over the scenario's pixel fields, its parameters converted from normalised units."""
+    fields = pixel_fields(scenario)
+    if method != "none" and not fields:
+        raise ValueError(f"method {method!r} needs a scenario with obstacles or bounds")
+    scale = float(policy.action_normalizer.scale(torch.zeros(1)).mean())
+    return make_handler(method, fields, **pixel_params(method, params if params is not None else METHOD_PARAMS[method], scale))
+
+
+def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, scenario: Scenario, seeds: Sequence[int],
+                     max_steps: int, success_coverage: float, frames: bool = False) -> list[dict]:
+    """Run one episode per seed, all at once (the policy batched over episodes, one simulator each).
+
+    An episode ends at max_steps or when gym-pusht's coverage exceeds 0.95. Returns per episode:
+    success (final coverage > ``success_coverage``), coverage (last step), max_reward, path_length
+    (px), obstacle_contacts, steps, steps_to_success (None if never), agent path (T, 2) and, with
+    ``frames``, the rendered 96 × 96 frames.
+    """
+    envs = [PushTObstacleEnv(scenario) for _ in seeds]
+    for env, seed in zip(envs, seeds):
+        env.reset(seed=int(seed))
+    states = torch.tensor(np.stack([env.state() for env in envs]), dtype=torch.float32)
+    done = np.zeros(len(envs), dtype=bool)
+    paths = [[s[:2].numpy().copy()] for s in states]
+    max_reward = np.zeros(len(envs))
+    coverage = np.array([env.coverage() for env in envs])
+    first_success = [None] * len(envs)
+    images = [[env.render()] for env in envs] if frames else None
+    policy.reset()
+    with torch.no_grad():
+        for step in range(max_steps):
+            action = policy.act(states, states[:, :2], handler).numpy()
+            for i, env in enumerate(envs):
+                if done[i]:
+                    continue
+                result = env.step(action[i])
+                max_reward[i] = max(max_reward[i], result.reward)
+                coverage[i] = result.coverage
+                paths[i].append(env.state()[:2])
+                if images is not None:
+                    images[i].append(env.render())
+                if result.coverage > success_coverage and first_success[i] is None:
+                    first_success[i] = step + 1
+                done[i] = result.coverage > 0.95
+            states = torch.tensor(np.stack([env.state() for env in envs]), dtype=torch.float32)
+            if done.all():
+                break
+    out = []
+    for i, env in enumerate(envs):
+        path = np.stack(paths[i])
+        out.append({"seed": int(seeds[i]), "success": bool(coverage[i] > success_coverage), "coverage": float(coverage[i]),
+                    "max_reward": float(max_reward[i]), "path_length": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
+                    "obstacle_contacts": env.counters.contacts, "steps": env.counters.steps, "steps_to_success": first_success[i],
+                    "path": path, "final_state": env.state(), **({"frames": np.stack(images[i])} if images is not None else {})})
+        env.close()
+    return out
+
+
+def summarise(episodes: list[dict]) -> dict:
+    """Table I's columns from per-episode results."""
+    reached = [e["steps_to_success"] for e in episodes if e["steps_to_success"] is not None]
+    return {
+        "success_rate": float(np.mean([e["success"] for e in episodes])),
+        "coverage": float(np.mean([e["coverage"] for e in episodes])),
+        "dp_score": float(np.mean([e["max_reward"] for e in episodes])),
+        "path_length": float(np.mean([e["path_length"] for e in episodes])),
+        "obstacle_contacts": float(np.mean([e["obstacle_contacts"] for e in episodes])),
+        "steps_to_success": float(np.mean(reached)) if reached else None,
+        "episodes": len(episodes),
+    }
+
+
+def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: str, methods: Sequence[str], protocol: PushTProtocol,
+              success_coverage: float, params: dict[str, dict] | None = None, obs: str = "state",
+              log: Callable[[str], None] = print) -> tuple[list[dict], dict[str, list[dict]]]:
+    """Every method on the protocol's seeds: Table I rows and the per-episode results per method."""
+    seeds = list(range(protocol.first_seed, protocol.first_seed + protocol.episodes))
+    rows, episodes = [], {}
+    params = {**METHOD_PARAMS, **(params or {})}
+    for method in methods:
+        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method]).float()
+        began = time.perf_counter()
+        episodes[method] = rollout_episodes(policy, handler, scenario, seeds, protocol.max_steps, success_coverage)
+        row = {"obs": obs, "scenario": scenario_name, "method": method, **summarise(episodes[method]),
+               "params_normalised": params[method], "seconds": time.perf_counter() - began, "protocol": asdict(protocol)}
+        rows.append(row)
+        log(f"{method:>17}: success {row['success_rate']:.3f}, coverage {row['coverage']:.3f}, DP score {row['dp_score']:.3f}, "
+            f"path {row['path_length']:.0f} px, contacts {row['obstacle_contacts']:.2f} ({row['seconds']:.0f} s)")
+    return rows, episodes
+
+
+def format_table(rows: list[dict]) -> str:
+    """Table I's layout: a row per method; success rate, coverage, DP score, path length, contacts."""
+    lines = ["| scenario | method | success rate | goal coverage | DP score | path length (px) | obstacle contacts | steps to success |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        reach = "—" if r["steps_to_success"] is None else f"{r['steps_to_success']:.0f}"
+        lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} | {r['coverage']:.3f} | {r['dp_score']:.3f} | "
+                     f"{r['path_length']:.0f} | {r['obstacle_contacts']:.2f} | {reach} |")
+    return "\n".join(lines)
+
+
+def load_pusht_policy(path: str | Path) -> StreamingFlowPolicy:
+    """A trained PushT policy (``policy.safetensors`` or the folder holding it), checked to be one."""
+    path = Path(path)
+    path = path / "policy.safetensors" if path.is_dir() else path
+    if not path.is_file():
+        raise FileNotFoundError(f"PushT policy not found: {path} (train one with `casf train pusht`)")
+    policy = load_policy(path)
+    if policy.config.obs_dim != 5 or policy.config.action_dim != 2:
+        raise ValueError(f"{path} is not a PushT state policy (obs_dim {policy.config.obs_dim}, action_dim {policy.config.action_dim})")
+    return policy

@@ -1,0 +1,43 @@
+"""The LASA protocols: the prototype's obstacle placement, seeded perturbed starts, per-shape tuning's rule."""
+
+import pytest
+import torch
+
+from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts
+from casf.data.lasa import load_lasa
+
+
+@pytest.mark.parametrize("shape, fractions", [("Khamesh", (0.6, 0.5)), ("NShape", (0.25, 0.2)), ("Sshape", (0.35, 0.5)),
+                                              ("heee", (0.3, 0.75)), ("Trapezoid", (0.3, 0.15)), ("BendedLine", (0.15, 0.15)),
+                                              ("DoubleBendedLine", (0.15, 0.75)), ("Spoon", (0.5, 0.5)), ("Angle", (0.5, 0.5))])
+def test_prototype_placement_is_the_listed_fraction_of_the_workspace(shape, fractions):
+    assert PROTOTYPE_FRACTIONS.get(shape, (0.5, 0.5)) == fractions
+    (spec,) = default_obstacles(load_lasa(shape), LasaProtocol(placement="prototype"))
+    fx, fy = fractions
+    assert spec["center"] == pytest.approx([-1 + 2 * fx, 1 - 2 * fy]) and spec["radius"] == 0.3
+
+
+def test_perturbed_starts_are_seeded_and_reproducible():
+    shape = load_lasa("Sshape")
+    protocol = LasaProtocol(starts=10)
+    a, b, c = perturbed_starts(shape, protocol, 0), perturbed_starts(shape, protocol, 0), perturbed_starts(shape, protocol, 1)
+    assert a.shape == (10, 2) and torch.equal(a, b) and not torch.equal(a, c)
+    assert torch.equal(a[0], shape.demos[6][0].float())  # the test demonstration's own start comes first
+    spread = (a[1:] - a[0]).std()
+    assert 0.02 < spread < 0.1
+
+
+def test_per_shape_tuning_never_picks_a_violating_setting():
+    grid = TUNING_GRIDS["cbf"]
+    outcomes = {g["gamma"]: (mfd, mpd) for g, mfd, mpd in zip(grid, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6), (0.01, 0.0, 0.0, 0.02, 0.0, 0.0))}
+    params, metrics = _tune("cbf", lambda p: {"masked_frechet": outcomes[p["gamma"]][0], "mpd": outcomes[p["gamma"]][1]})
+    assert params == {"gamma": 1.0} and metrics["mpd"] == 0.0  # 0.5 has the lowest mFD but penetrates
+    params, _ = _tune("cbf", lambda p: {"masked_frechet": 0.1, "mpd": 0.01 * p["gamma"]})  # nothing safe: least penetration
+    assert params == {"gamma": 0.5}
+
+
+def test_bad_protocol_values_are_errors():
+    with pytest.raises(ValueError, match="placement must be one of"):
+        LasaProtocol(placement="random")
+    with pytest.raises(ValueError, match="starts must be >= 1"):
+        LasaProtocol(starts=0)
