@@ -69,3 +69,29 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     actions = torch.stack([policy.act(obs, start, handler) for _ in range(16)])
     assert min(f(actions.double()).min().item() for f in fields) > 0.0
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
+
+
+def test_image_encoder_runs_on_real_frames_and_round_trips(tmp_path):
+    from casf.bench.pusht import IMAGE_FEATURES, pusht_config, pusht_windows
+    from casf.data.pusht import load_pusht
+    from casf.policy import StreamingFlowPolicy, load_policy, save_policy
+    from casf.policy.vision import random_crops
+
+    data = load_pusht(DATA, episodes=[0], images=True)
+    w = pusht_windows(data, 2, 16, "image")
+    assert w["obs"].dtype == torch.int16 and w["obs"].shape[-1] == IMAGE_FEATURES
+    assert torch.equal(w["obs"][5, -1, 2:].reshape(96, 96, 3), data.images[0][5].to(torch.int16))  # the frame, channels last
+    policy = StreamingFlowPolicy(pusht_config("image", hidden=32, depth=1))
+    lo = torch.cat([torch.tensor([12.0, 25.0]), torch.zeros(IMAGE_FEATURES - 2)])
+    hi = torch.cat([torch.tensor([511.0, 511.0]), torch.full((IMAGE_FEATURES - 2,), 255.0)])
+    policy.fit_normalizers(torch.stack([lo, hi]), torch.cat(data.actions).float())
+    loss = policy.loss({"obs": w["obs"][:8], "action": w["action"][:8]})
+    loss.backward()
+    assert torch.isfinite(loss) and all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+    policy.eval()
+    obs = w["obs"][:3].float()
+    actions = policy.predict(obs, obs[:, -1, :2])
+    assert actions.shape == (3, 8, 2) and torch.isfinite(actions).all()
+    assert torch.equal(load_policy(save_policy(policy, tmp_path / "p.safetensors")).predict(obs, obs[:, -1, :2]), actions)
+    crops = random_crops(torch.arange(2 * 3 * 10 * 10.0).reshape(2, 3, 10, 10), 4, torch.Generator().manual_seed(0))
+    assert crops.shape == (2, 3, 4, 4) and crops[0, 0, 0, 1] - crops[0, 0, 0, 0] == 1  # contiguous windows

@@ -132,7 +132,7 @@ def cmd_bench_pusht(args) -> None:
         print(f"scenario {name}: {crossing_fraction(scenario, [s[:, :2] for s in data.states]):.3f} of the demonstrations cross it")
     if args.episodes and args.protocol == "sfp":
         protocol = PushTProtocol(first_seed=protocol.first_seed, episodes=args.episodes, max_steps=protocol.max_steps)
-    rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs,
+    rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs, margin_px=args.margin,
                                log=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_table(rows))
     if args.json:
@@ -398,7 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     train = sub.add_parser("train", help="train policies").add_subparsers(dest="task", required=True)
     train_pusht = train.add_parser("pusht", help="an SFP on the PushT demonstrations (resumable)")
-    train_pusht.add_argument("--obs", choices=("state",), default="state")
+    train_pusht.add_argument("--obs", choices=("state", "image"), default="state")
     train_pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR)")
     train_pusht.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
     train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000)")
@@ -410,12 +410,14 @@ def build_parser() -> argparse.ArgumentParser:
     train_pusht.set_defaults(func=cmd_train_pusht)
 
     pusht = bench.add_parser("pusht", help="PushT with obstacles / bounds: every method, the paper's Table I")
-    pusht.add_argument("--obs", choices=("state",), default="state")
+    pusht.add_argument("--obs", choices=("state", "image"), default="state", help="for the JSON rows (the policy decides)")
     pusht.add_argument("--policy", required=True, help="a trained policy (folder or .safetensors)")
     pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR): the success threshold")
     pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
                        help="table1: seeds 100000+, 300 steps, a scenario; sfp: no obstacle, seeds 500-599, 200 steps")
     pusht.add_argument("--episodes", type=int, default=50)
+    pusht.add_argument("--margin", type=float, default=0.0,
+                       help="extra clearance (px) of the shaped commands, for the agent's PD lag behind them")
     pusht.add_argument("--methods", help="comma-separated (default: all)")
     pusht.add_argument("--scenario", default="prototype", help="prototype, circle, box, bounds, circle_bounds, or a JSON file")
     pusht.add_argument("--json")

@@ -79,7 +79,8 @@ class CBFQP(_HalfSpaceFilter):
     {d_k >= 0} forward-invariant. Samples where at most one constraint binds use
     the closed form (all of them when K = 1); the rest go to ``solver`` through
     ``qpsolvers`` (``"daqp"`` default; ``"quadprog"``, ``"osqp"`` where installed).
-    ``closed_form=False`` sends every sample to the solver. Inside several obstacles at once
+    ``closed_form=False`` sends every sample to the solver. ``margin`` m keeps d_k >= m
+    instead (the barrier h_k = d_k − m). Inside several obstacles at once
     the rows can contradict each other: the sample then gets the slack relaxation
     (``slack_weight`` ρ, module docstring) and is counted in ``relaxed_samples``.
     """
@@ -92,11 +93,15 @@ class CBFQP(_HalfSpaceFilter):
         *,
         closed_form: bool = True,
         slack_weight: float = SLACK_WEIGHT,
+        margin: float = 0.0,
     ):
         if not gamma > 0.0:
             raise ValueError(f"gamma must be > 0, got {gamma}")
+        if not margin >= 0.0:
+            raise ValueError(f"margin must be >= 0, got {margin}")
         super().__init__(fields, solver, fast_path=closed_form, slack_weight=slack_weight)
         self.gamma = float(gamma)
+        self.margin = float(margin)
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
-        return -self.gamma * d, d.new_ones(d.shape, dtype=bool)
+        return -self.gamma * (d - self.margin), d.new_ones(d.shape, dtype=bool)

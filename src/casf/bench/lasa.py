@@ -39,6 +39,9 @@ from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, save_policy
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
 DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
+# The policies run in float32, where a distance of order 1 rounds to ~1e-7: the barrier keeps this clearance so
+# that "never inside" holds in the metrics' float64 too (a rollout measured −3.4e−8 without it).
+FLOAT32_MARGIN = 1e-6
 OBSERVATIONS = ("position-velocity", "position")
 PLACEMENTS = ("demo", "prototype")
 TUNINGS = ("train", "per-shape")
@@ -53,8 +56,8 @@ PROTOTYPE_FRACTIONS = {
 TUNING_GRIDS = {
     "cbf": [{"gamma": g} for g in (0.5, 1.0, 5.0, 10.0, 20.0, 50.0)],
     "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
-    "casf-barrier": [{"kappa": 20.0, "alpha": a, "beta": 0.0} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
-    "casf-directional": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
+    "casf-barrier": [{"kappa": 20.0, "alpha": a, "beta": 0.0, "margin": FLOAT32_MARGIN} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
+    "casf-directional": [{"kappa": 50.0, "alpha": a, "beta": 0.0, "margin": FLOAT32_MARGIN} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
 }
 
 
@@ -92,8 +95,8 @@ METHOD_PARAMS: dict[str, dict] = {
     "projection": {"margin": 0.0},
     "cbf": {"gamma": 5.0},
     "casf": {"kappa": 50.0, "alpha": 20.0, "beta": 0.0},
-    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": 0.0},
-    "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": 0.0},
+    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": 0.0, "margin": FLOAT32_MARGIN},
+    "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": 0.0, "margin": FLOAT32_MARGIN},
 }
 
 

@@ -39,7 +39,8 @@ from casf.handler import ConstraintHandler
 from casf.methods import make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
 
-OBSERVATIONS = ("state",)
+OBSERVATIONS = ("state", "image")
+IMAGE_FEATURES = 2 + 3 * 96 * 96  # per step: agent x, y, then the 96 × 96 × 3 frame (0–255)
 # In normalised action units (the policy's [−1, 1] frame), converted to pixels by :func:`pixel_params`: the one
 # rule `casf bench lasa-sweep` chose on LASA's training demonstrations — never on PushT's test seeds.
 METHOD_PARAMS: dict[str, dict] = LASA_RULE
@@ -59,43 +60,76 @@ SFP_PROTOCOL = PushTProtocol(first_seed=500, episodes=100, max_steps=200)
 
 
 def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
-    """The SFP for PushT: 2 observations of (agent xy, block xy, θ), chunks of 16 positions, 8 executed.
+    """The SFP for PushT: 2 observations, chunks of 16 positions, 8 executed.
 
-    (``displaced_obs`` is off: on LASA it made tracking and recovery worse.)
+    ``obs="state"``: (agent xy, block xy, θ); ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of
+    :mod:`casf.policy.vision` in the encoder slot, random 84 × 84 crops. (``displaced_obs`` is off: on
+    LASA it made tracking and recovery worse.)
     """
     if obs not in OBSERVATIONS:
         raise ValueError(f"obs must be one of {OBSERVATIONS}, got {obs!r}")
-    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=512, depth=4, steps=20_000,
+    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=20_000,
                 batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
+    if obs == "image":
+        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=10_000)
     return SFPConfig(**{**base, **overrides})
 
 
-def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int) -> dict[str, Tensor]:
-    """Training windows: obs (N, T_o, 5) states, action (N, T_p, 2) = [agent position_i, a_i, …, a_{i+T_p−2}].
+def step_observations(data: PushTData, obs: str) -> list[Tensor]:
+    """Per episode the observation of every step: states (T, 5) float32, or [agent xy, frame] (T, 27650) int16.
 
-    The history repeats the first state before an episode's start; chunks repeat the last action after its end.
+    Image observations stay integers (the agent's recorded positions are whole pixels; frames 0–255):
+    2.8 GB for the whole set's windows instead of 5.7 GB as float32.
     """
-    obs, act = [], []
-    for states, actions in zip(data.states, data.actions):
+    if obs == "state":
+        return [s.float() for s in data.states]
+    if data.images is None:
+        raise ValueError("image observations need the frames: load_pusht(path, images=True)")
+    return [torch.cat([s[:, :2].round(), f.reshape(len(f), -1).double()], dim=-1).to(torch.int16)
+            for s, f in zip(data.states, data.images)]
+
+
+def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int, obs: str = "state") -> dict[str, Tensor]:
+    """Training windows: obs (N, T_o, O) (:func:`step_observations`), action (N, T_p, 2) = [agent position_i, a_i, …, a_{i+T_p−2}].
+
+    The history repeats the first step before an episode's start; chunks repeat the last action after its end.
+    """
+    observations, act = [], []
+    for o, states, actions in zip(step_observations(data, obs), data.states, data.actions):
         t = states.shape[0]
         steps = torch.arange(t)
-        obs.append(states[(steps[:, None] + torch.arange(1 - obs_horizon, 1)).clamp(min=0)])
+        observations.append(o[(steps[:, None] + torch.arange(1 - obs_horizon, 1)).clamp(min=0)])
         future = actions[(steps[:, None] + torch.arange(pred_horizon - 1)).clamp(max=t - 1)]  # (T, T_p − 1, 2)
         act.append(torch.cat([states[:, None, :2], future], dim=1))
-    return {"obs": torch.cat(obs).float(), "action": torch.cat(act).float()}
+    return {"obs": torch.cat(observations), "action": torch.cat(act).float()}
 
 
 def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,
                 time_budget: float | None = None, save_every: int = 1000) -> StreamingFlowPolicy:
-    """Train (or continue) an SFP-state on the demonstrations; checkpoints in ``out`` (resumable)."""
-    data = load_pusht(data_path)
-    windows = pusht_windows(data, config.obs_horizon, config.pred_horizon)
+    """Train (or continue) an SFP-state or SFP-image on the demonstrations; checkpoints in ``out`` (resumable)."""
+    obs = "image" if config.encoder == "image" else "state"
+    data = load_pusht(data_path, images=obs == "image")
+    windows = pusht_windows(data, config.obs_horizon, config.pred_horizon, obs)
     torch.manual_seed(config.seed)
     policy = StreamingFlowPolicy(config)
-    policy.fit_normalizers(torch.cat(data.states).float(), torch.cat(data.actions).float())
+    if obs == "image":  # agent positions by their range, image values by their fixed range 0–255
+        positions = torch.cat(data.states)[:, :2].float()
+        lo = torch.cat([positions.min(0).values, torch.zeros(IMAGE_FEATURES - 2)])
+        hi = torch.cat([positions.max(0).values, torch.full((IMAGE_FEATURES - 2,), 255.0)])
+        policy.fit_normalizers(torch.stack([lo, hi]), torch.cat(data.actions).float())
+    else:
+        policy.fit_normalizers(torch.cat(data.states).float(), torch.cat(data.actions).float())
     result = train_policy(policy, windows, out, resume=resume, progress=progress, time_budget=time_budget, save_every=save_every,
-                          notes={"task": "pusht", "obs": "state", "data": str(data_path)})
+                          notes={"task": "pusht", "obs": obs, "data": str(data_path)})
     return result.policy
+
+
+def observation(env: PushTObstacleEnv, encoder: str) -> np.ndarray:
+    """The policy's observation of the environment now: the state, or [agent xy, the 96 × 96 frame]."""
+    state = env.state()
+    if encoder == "image":
+        return np.concatenate([state[:2], env.render().reshape(-1)])
+    return state
 
 
 def demo_final_coverage(data: PushTData) -> np.ndarray:
@@ -120,13 +154,23 @@ def pixel_params(method: str, params: dict, scale: float) -> dict:
     return out
 
 
-def pusht_handler(method: str, scenario: Scenario, policy: StreamingFlowPolicy, params: dict | None = None) -> ConstraintHandler:
-    """The method over the scenario's pixel fields, its parameters converted from normalised units."""
+def pusht_handler(method: str, scenario: Scenario, policy: StreamingFlowPolicy, params: dict | None = None,
+                  margin_px: float = 0.0) -> ConstraintHandler:
+    """The method over the scenario's pixel fields, its parameters converted from normalised units.
+
+    ``margin_px`` is an extra clearance the shaped *commands* keep (every method but ``none``): the agent
+    trails its commanded position under gym-pusht's PD control (by 11.6 px at the median of the
+    demonstrations, 28 px at the 90th percentile), so commands on an obstacle's boundary let the agent
+    cut into it.
+    """
     fields = pixel_fields(scenario)
     if method != "none" and not fields:
         raise ValueError(f"method {method!r} needs a scenario with obstacles or bounds")
     scale = float(policy.action_normalizer.scale(torch.zeros(1)).mean())
-    return make_handler(method, fields, **pixel_params(method, params if params is not None else METHOD_PARAMS[method], scale))
+    converted = pixel_params(method, params if params is not None else METHOD_PARAMS[method], scale)
+    if method != "none" and margin_px:
+        converted["margin"] = converted.get("margin", 0.0) + margin_px
+    return make_handler(method, fields, **converted)
 
 
 def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, scenario: Scenario, seeds: Sequence[int],
@@ -135,23 +179,34 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
 
     An episode ends at max_steps or when gym-pusht's coverage exceeds 0.95. Returns per episode:
     success (final coverage > ``success_coverage``), coverage (last step), max_reward, path_length
-    (px), obstacle_contacts, steps, steps_to_success (None if never), agent path (T, 2) and, with
-    ``frames``, the rendered 96 × 96 frames.
+    (px), obstacle_contacts (steps with the *agent* touching an obstacle or outside the bounds, from
+    the physics), command_violations (steps whose *commanded* position is inside an inflated
+    obstacle or outside the shrunk bounds) and min_command_clearance (px), steps, steps_to_success
+    (None if never), agent path (T, 2) and, with ``frames``, the rendered 96 × 96 frames.
     """
+    fields = pixel_fields(scenario)
     envs = [PushTObstacleEnv(scenario) for _ in seeds]
     for env, seed in zip(envs, seeds):
         env.reset(seed=int(seed))
-    states = torch.tensor(np.stack([env.state() for env in envs]), dtype=torch.float32)
+    encoder = policy.config.encoder
+    observe = lambda: torch.tensor(np.stack([observation(env, encoder) for env in envs]), dtype=torch.float32)  # noqa: E731
+    states = observe()
     done = np.zeros(len(envs), dtype=bool)
-    paths = [[s[:2].numpy().copy()] for s in states]
+    paths = [[env.state()[:2]] for env in envs]
     max_reward = np.zeros(len(envs))
     coverage = np.array([env.coverage() for env in envs])
     first_success = [None] * len(envs)
+    command_violations, command_clearance = np.zeros(len(envs), dtype=int), np.full(len(envs), np.inf)
     images = [[env.render()] for env in envs] if frames else None
     policy.reset()
     with torch.no_grad():
         for step in range(max_steps):
-            action = policy.act(states, states[:, :2], handler).numpy()
+            action_t = policy.act(states, states[:, :2], handler)
+            action = action_t.numpy()
+            if fields:
+                clear = torch.stack([f(action_t.double()) for f in fields]).amin(0).numpy()
+                command_violations += (clear < 0) & ~done
+                command_clearance = np.where(done, command_clearance, np.minimum(command_clearance, clear))
             for i, env in enumerate(envs):
                 if done[i]:
                     continue
@@ -164,7 +219,7 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
                 if result.coverage > success_coverage and first_success[i] is None:
                     first_success[i] = step + 1
                 done[i] = result.coverage > 0.95
-            states = torch.tensor(np.stack([env.state() for env in envs]), dtype=torch.float32)
+            states = observe()
             if done.all():
                 break
     out = []
@@ -172,7 +227,9 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
         path = np.stack(paths[i])
         out.append({"seed": int(seeds[i]), "success": bool(coverage[i] > success_coverage), "coverage": float(coverage[i]),
                     "max_reward": float(max_reward[i]), "path_length": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
-                    "obstacle_contacts": env.counters.contacts, "steps": env.counters.steps, "steps_to_success": first_success[i],
+                    "obstacle_contacts": env.counters.contacts, "command_violations": int(command_violations[i]),
+                    "min_command_clearance": float(command_clearance[i]),
+                    "steps": env.counters.steps, "steps_to_success": first_success[i],
                     "path": path, "final_state": env.state(), **({"frames": np.stack(images[i])} if images is not None else {})})
         env.close()
     return out
@@ -187,24 +244,27 @@ def summarise(episodes: list[dict]) -> dict:
         "dp_score": float(np.mean([e["max_reward"] for e in episodes])),
         "path_length": float(np.mean([e["path_length"] for e in episodes])),
         "obstacle_contacts": float(np.mean([e["obstacle_contacts"] for e in episodes])),
+        "command_violations": float(np.mean([e["command_violations"] for e in episodes])),
+        "min_command_clearance": float(min(e["min_command_clearance"] for e in episodes)),
         "steps_to_success": float(np.mean(reached)) if reached else None,
         "episodes": len(episodes),
     }
 
 
 def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: str, methods: Sequence[str], protocol: PushTProtocol,
-              success_coverage: float, params: dict[str, dict] | None = None, obs: str = "state",
+              success_coverage: float, params: dict[str, dict] | None = None, obs: str = "state", margin_px: float = 0.0,
               log: Callable[[str], None] = print) -> tuple[list[dict], dict[str, list[dict]]]:
     """Every method on the protocol's seeds: Table I rows and the per-episode results per method."""
     seeds = list(range(protocol.first_seed, protocol.first_seed + protocol.episodes))
     rows, episodes = [], {}
     params = {**METHOD_PARAMS, **(params or {})}
     for method in methods:
-        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method]).float()
+        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method], margin_px).float()
         began = time.perf_counter()
         episodes[method] = rollout_episodes(policy, handler, scenario, seeds, protocol.max_steps, success_coverage)
         row = {"obs": obs, "scenario": scenario_name, "method": method, **summarise(episodes[method]),
-               "params_normalised": params[method], "seconds": time.perf_counter() - began, "protocol": asdict(protocol)}
+               "params_normalised": params[method], "margin_px": margin_px if method != "none" else 0.0,
+               "seconds": time.perf_counter() - began, "protocol": asdict(protocol)}
         rows.append(row)
         log(f"{method:>17}: success {row['success_rate']:.3f}, coverage {row['coverage']:.3f}, DP score {row['dp_score']:.3f}, "
             f"path {row['path_length']:.0f} px, contacts {row['obstacle_contacts']:.2f} ({row['seconds']:.0f} s)")
@@ -213,12 +273,14 @@ def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: st
 
 def format_table(rows: list[dict]) -> str:
     """Table I's layout: a row per method; success rate, coverage, DP score, path length, contacts."""
-    lines = ["| scenario | method | success rate | goal coverage | DP score | path length (px) | obstacle contacts | steps to success |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = ["| scenario | method | success rate | goal coverage | DP score | path length (px) | obstacle contacts (agent) | "
+             "command violations | min command clearance (px) | steps to success |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         reach = "—" if r["steps_to_success"] is None else f"{r['steps_to_success']:.0f}"
         lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} | {r['coverage']:.3f} | {r['dp_score']:.3f} | "
-                     f"{r['path_length']:.0f} | {r['obstacle_contacts']:.2f} | {reach} |")
+                     f"{r['path_length']:.0f} | {r['obstacle_contacts']:.2f} | {r['command_violations']:.2f} | "
+                     f"{r['min_command_clearance']:.1f} | {reach} |")
     return "\n".join(lines)
 
 
@@ -229,6 +291,6 @@ def load_pusht_policy(path: str | Path) -> StreamingFlowPolicy:
     if not path.is_file():
         raise FileNotFoundError(f"PushT policy not found: {path} (train one with `casf train pusht`)")
     policy = load_policy(path)
-    if policy.config.obs_dim != 5 or policy.config.action_dim != 2:
-        raise ValueError(f"{path} is not a PushT state policy (obs_dim {policy.config.obs_dim}, action_dim {policy.config.action_dim})")
+    if policy.config.obs_dim not in (5, IMAGE_FEATURES) or policy.config.action_dim != 2:
+        raise ValueError(f"{path} is not a PushT policy (obs_dim {policy.config.obs_dim}, action_dim {policy.config.action_dim})")
     return policy

@@ -6,6 +6,8 @@ from dataclasses import asdict, dataclass, fields
 
 from casf.integrators import STEPPERS
 
+ENCODERS = ("mlp", "image")
+
 
 @dataclass
 class SFPConfig:
@@ -34,6 +36,12 @@ class SFPConfig:
     gain: float = 2.0
     sigma0: float = 0.05
     displaced_obs: tuple[int, ...] = ()
+    # observation encoder: "mlp" (state vectors) or "image" (per step: image_positions values, then an
+    # image_size × image_size × 3 image, 0–255; random crops of image_crop while training)
+    encoder: str = "mlp"
+    image_positions: int = 2
+    image_size: int = 96
+    image_crop: int = 84
     # network
     hidden: int = 256
     depth: int = 4
@@ -75,6 +83,11 @@ class SFPConfig:
         if self.displaced_obs and (len(self.displaced_obs) != self.action_dim or not all(0 <= i < self.obs_dim for i in self.displaced_obs)):
             raise ValueError(f"SFPConfig.displaced_obs must name {self.action_dim} observation features in [0, {self.obs_dim}) "
                              f"(one per action dimension), got {self.displaced_obs}")
+        if self.encoder not in ENCODERS:
+            raise ValueError(f"SFPConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}")
+        if self.encoder == "image" and self.obs_dim != self.image_positions + 3 * self.image_size**2:
+            raise ValueError(f"SFPConfig.obs_dim must be image_positions + 3 * image_size**2 = "
+                             f"{self.image_positions + 3 * self.image_size**2} for the image encoder, got {self.obs_dim}")
         if self.integrator not in STEPPERS:
             raise ValueError(f"SFPConfig.integrator must be one of {sorted(STEPPERS)}, got {self.integrator!r}")
 

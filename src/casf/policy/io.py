@@ -18,7 +18,7 @@ def save_policy(policy: StreamingFlowPolicy, path: str | Path, notes: dict | Non
     """Write ``path`` (.safetensors: network weights) and its .json (config, normaliser statistics, notes)."""
     state = {k: v for k, v in policy.state_dict().items() if not k.startswith(NORMALIZERS)}
     normalizers = {name: {"lo": getattr(policy, name).lo.tolist(), "hi": getattr(policy, name).hi.tolist()} for name in NORMALIZERS}
-    meta = {"config": policy.config.to_dict(), "encoder": "state", "normalizers": normalizers, "notes": notes or {}}
+    meta = {"config": policy.config.to_dict(), "normalizers": normalizers, "notes": notes or {}}
     return save_checkpoint(path, state, meta, KIND)
 
 

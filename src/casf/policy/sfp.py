@@ -25,7 +25,15 @@ from casf.integrators import handler_euler, stepper
 from casf.policy.config import SFPConfig
 from casf.policy.flows import stabilising_flow_sample
 from casf.policy.network import StateEncoder, VelocityNet
+from casf.policy.vision import ImageEncoder
 from casf.policy.normalizer import MinMaxNormalizer
+
+
+def default_encoder(config: SFPConfig) -> nn.Module:
+    """The encoder the config names: an MLP over state vectors, or the CNN of :mod:`casf.policy.vision`."""
+    if config.encoder == "image":
+        return ImageEncoder(config.image_positions, config.image_size, config.image_crop, config.obs_horizon, config.hidden)
+    return StateEncoder(config.obs_dim, config.obs_horizon, config.hidden)
 
 
 class StreamingFlowPolicy(nn.Module):
@@ -47,7 +55,7 @@ class StreamingFlowPolicy(nn.Module):
         self.action_normalizer = MinMaxNormalizer(c.action_dim)
         with torch.random.fork_rng(devices=[]):  # weights are a function of config.seed alone
             torch.manual_seed(c.seed)
-            encoder = encoder if encoder is not None else StateEncoder(c.obs_dim, c.obs_horizon, c.hidden)
+            encoder = encoder if encoder is not None else default_encoder(c)
             self.net = VelocityNet(c.action_dim, c.hidden, c.depth, c.time_embed, c.time_scale, encoder)
         self._history: list[Tensor] = []
         self._plan: Iterator[Tensor] | None = None
@@ -71,6 +79,7 @@ class StreamingFlowPolicy(nn.Module):
         actions are shifted by the same σ0 ε (in physical units), see :class:`SFPConfig`.
         """
         obs, chunk = self._check_batch(batch)
+        obs = obs.to(chunk.dtype)  # image observations may be stored as integers
         chunk_n = self.action_normalizer.normalize(chunk)
         b = chunk.shape[0]
         t = torch.rand(b, generator=generator, device=chunk.device, dtype=chunk.dtype)
