@@ -15,8 +15,24 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from casf import (CASF, CBFQP, Box, Capsule, Cylinder, HalfSpace, HardProjection, InsideBox, Intersection, JointLimits,
-                  Negation, NeuralSDF, NoShaping, Polygon, Sphere, Union)
+from casf import (
+    CASF,
+    CBFQP,
+    Box,
+    Capsule,
+    Cylinder,
+    HalfSpace,
+    HardProjection,
+    InsideBox,
+    Intersection,
+    JointLimits,
+    Negation,
+    NeuralSDF,
+    NoShaping,
+    Polygon,
+    Sphere,
+    Union,
+)
 
 FUZZ = settings(max_examples=120, deadline=None, derandomize=True)
 

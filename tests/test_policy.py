@@ -8,7 +8,7 @@ import sys
 import pytest
 import torch
 
-from casf import CASF, ConstraintHandler, Sphere
+from casf import ConstraintHandler
 from casf.data import make_windows
 from casf.integrators import integrate
 from casf.policy import SFPConfig, StreamingFlowPolicy, first_order_hold, load_policy, save_policy, stabilising_flow_sample, train_policy

@@ -289,3 +289,14 @@ def test_rendered_frame_shows_the_obstacle_without_a_y_flip():
     step = env.step([100, 100])
     assert is_obstacle_colour(step.observation["pixels"][int(450 * 96 / 512), 48])
     assert env.render(visualize=True).shape == (680, 680, 3)
+
+
+def test_policy_frames_leave_the_obstacles_out_and_the_physics_keeps_them():
+    scenario = load_scenario({"obstacles": [{"type": "box", "center": [256, 450], "half_extents": [60, 25]}]})
+    env, free = PushTObstacleEnv(scenario), PushTObstacleEnv()
+    state = [100, 100, 300, 250, 0.0]
+    env.reset(state=state)
+    free.reset(state=state)
+    assert np.array_equal(env.render(obstacles=False), free.render())  # what the image policy was trained on
+    assert not np.array_equal(env.render(), free.render())  # figures still show them
+    assert len(env.obstacle_bodies) == 1 and all(s in env.env.space.shapes for s in env.obstacle_bodies[0].shapes)

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from casf import CBFQP, PullbackCASF, Robot, Sphere
-from casf.methods import ROBOT_METHODS, make_handler
 from casf.bench.arm_barrier import elbow_scene, elbow_starts, push_elbow
+from casf.methods import ROBOT_METHODS, make_handler
 from casf.robots.scene import MujocoScene, add_obstacles, load_obstacles, scene_fields
 
 F64 = torch.float64

@@ -23,6 +23,7 @@ from casf.fields.spec import field_from_spec
 from casf.methods import make_handler
 from casf.policy import SFPConfig
 
+
 def candidates() -> dict[str, list[dict]]:
     """The grid per method."""
     barrier = [{"kappa": k, "alpha": a, "beta": b} for k, a, b in itertools.product((10.0, 20.0, 50.0), (0.05, 0.1, 0.2), (0.0, -0.5, -0.8))]

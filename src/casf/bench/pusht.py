@@ -125,10 +125,15 @@ def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, re
 
 
 def observation(env: PushTObstacleEnv, encoder: str) -> np.ndarray:
-    """The policy's observation of the environment now: the state, or [agent xy, the 96 × 96 frame]."""
+    """The policy's observation of the environment now: the state, or [agent xy, the 96 × 96 frame].
+
+    Frames are rendered without the obstacles, like the demonstrations the policy learned from: drawn in,
+    they put the image policy out of distribution (measured: coverage 0.10 on prototype-flipped, the
+    block never pushed); the constraints are the shaper's input, not the policy's — as for the state policy.
+    """
     state = env.state()
     if encoder == "image":
-        return np.concatenate([state[:2], env.render().reshape(-1)])
+        return np.concatenate([state[:2], env.render(obstacles=False).reshape(-1)])
     return state
 
 

@@ -38,7 +38,7 @@ AGENT_RADIUS = 15.0  # gym-pusht's agent: pymunk.Circle(body, 15) in PushTEnv._s
 TABLE_SIZE = 512.0
 ACTION_LOW = (12.0, 25.0)  # min and max of data/action over the 206 demonstrations (pixels)
 ACTION_HIGH = (511.0, 511.0)
-DEFAULT_SCENARIOS = ("prototype", "circle", "box", "bounds", "circle_bounds")
+DEFAULT_SCENARIOS = ("prototype", "prototype-flipped", "circle", "box", "bounds", "circle_bounds")
 OBSTACLE_COLOR = (178, 34, 34, 255)  # firebrick: unlike the agent, block, goal and walls
 OBSTACLE_COLLISION_TYPE = 2  # gym-pusht's agent and block have collision type 0
 OBSERVATION_TYPES = ("state", "pixels_agent_pos")
@@ -161,6 +161,9 @@ def default_scenario(name: str) -> Scenario:
       prototype's plots, its top edge; in the image it is the lower left), radius 0.15 · mean(s) =
       73.875 (0.3 of the normalised span 2, the two axes' spans averaged). It cuts 15 px into the goal T
       (6.6 % of its area), so full coverage is out of reach there;
+    - ``prototype-flipped``: the same circle mirrored in y, (136.75, 122.5) — the prototype flipped y
+      between its environment and its shaper, so which of the two its physics had is not known; this one
+      leaves the goal free;
     - ``circle``: radius 50 at (380, 380), clear of the goal T by 65 px;
     - ``box``: half extents (60, 25) at (256, 450), clear of the goal by 75 px;
     - ``bounds``: the workspace [40, 472]², no obstacle;
@@ -174,6 +177,7 @@ def default_scenario(name: str) -> Scenario:
     bounds = [[40.0, 40.0], [472.0, 472.0]]
     table = {
         "prototype": {"obstacles": [prototype]},
+        "prototype-flipped": {"obstacles": [{**prototype, "center": [prototype["center"][0], TABLE_SIZE - prototype["center"][1]]}]},
         "circle": {"obstacles": [circle]},
         "box": {"obstacles": [box]},
         "bounds": {"bounds": bounds},
@@ -401,9 +405,18 @@ class PushTObstacleEnv:
         e = self.env
         return np.array([*e.agent.position, *e.block.position, e.block.angle % (2 * math.pi)])
 
-    def render(self, visualize: bool = False) -> np.ndarray:
-        """An RGB frame, (96, 96, 3) uint8 as the policy sees it, or (680, 680, 3) with the last action marked."""
-        return self.env.render() if visualize else self.env._render(visualize=False)
+    def render(self, visualize: bool = False, obstacles: bool = True) -> np.ndarray:
+        """An RGB frame, (96, 96, 3) uint8 as the policy sees it, or (680, 680, 3) with the last action marked.
+
+        ``obstacles=False`` draws the table without them: the frame an image policy was trained on
+        (the demonstrations have no obstacles; the constraints are the shaper's business, not its input).
+        """
+        shapes = [] if obstacles else [shape for body in self.obstacle_bodies for shape in body.shapes]
+        self.env.space.remove(*shapes)
+        try:
+            return self.env.render() if visualize else self.env._render(visualize=False)
+        finally:
+            self.env.space.add(*shapes)
 
     def close(self) -> None:
         self.env.close()

@@ -25,8 +25,8 @@ from casf.integrators import handler_euler, stepper
 from casf.policy.config import SFPConfig
 from casf.policy.flows import stabilising_flow_sample
 from casf.policy.network import StateEncoder, VelocityNet
-from casf.policy.vision import ImageEncoder
 from casf.policy.normalizer import MinMaxNormalizer
+from casf.policy.vision import ImageEncoder
 
 
 def default_encoder(config: SFPConfig) -> nn.Module:

@@ -31,7 +31,7 @@ import torch
 from casf.fields import DistanceField
 from casf.robots.constraints import RobotConstraints
 from casf.robots.robot import Robot
-from casf.shaping.casf import DEFAULTS, CASF
+from casf.shaping.casf import CASF, DEFAULTS
 
 PULLBACKS = ("normal", "full")
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
