@@ -31,3 +31,8 @@ def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):
     report = json.loads((tmp_path / "b.json").read_text())
     assert report["command"].startswith("casf bench barrier --scenes wedge")
     assert {r["mode"] for r in report["rows"]} == {"barrier", "directional"} and all(r["min_clearance"] >= -1e-12 for r in report["rows"])
+
+
+def test_demo_runs_end_to_end(tmp_path):
+    main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--cache", str(tmp_path / "cache"), "--no-progress"])
+    assert {"shaping.png", "lasa_Sshape.png", "lasa_sshape.json", "lasa_sshape_trajectories.npz"} <= {p.name for p in (tmp_path / "demo").iterdir()}

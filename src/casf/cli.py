@@ -180,7 +180,7 @@ def _write_lasa_outputs(args, runs, protocol, config) -> None:
         print(f"wrote {path}")
     if args.trajectories:
         print(f"wrote {save_trajectories(args.trajectories, runs)}")
-    if args.plots and len(runs) > 1:
+    if getattr(args, "plots", None) and len(runs) > 1:
         from casf.plots.lasa_figure import plot_lasa_grid
 
         print(f"wrote {plot_lasa_grid(runs, Path(args.plots) / 'lasa_grid_casf-barrier.png')}")
