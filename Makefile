@@ -9,6 +9,8 @@ SHARED ?= ../shared
 PUSHT_ZARR ?= $(SHARED)/data/pusht/pusht_cchi_v7_replay.zarr
 TORCH_VERSION ?= 2.13.0
 ROBOSUITE_VERSION ?= 1.5.2
+# headless MuJoCo rendering (arm figures); must be chosen before mujoco is first imported
+MUJOCO_GL ?= egl
 STAMP := $(VENV)/.casf-installed
 
 .PHONY: demo test bench-speed clean
@@ -17,7 +19,7 @@ STAMP := $(VENV)/.casf-installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q torch==$(TORCH_VERSION)
-	$(PY) -m pip install -q -e '.[bench,sdf,arm,pusht,dev]'
+	$(PY) -m pip install -q -e '.[bench,sdf,arm,pusht,ur,dev]'
 	$(PY) -m pip install -q --no-deps robosuite==$(ROBOSUITE_VERSION)
 	touch $(STAMP)
 
@@ -25,7 +27,7 @@ demo: $(STAMP)
 	MPLBACKEND=Agg $(VENV)/bin/casf demo --out casf-demo
 
 test: $(STAMP)
-	CASF_PUSHT_ZARR=$(PUSHT_ZARR) MPLBACKEND=Agg $(PY) -m pytest -q -n 2 --durations=10
+	CASF_PUSHT_ZARR=$(PUSHT_ZARR) MPLBACKEND=Agg MUJOCO_GL=$(MUJOCO_GL) $(PY) -m pytest -q -n 2 --durations=10
 
 bench-speed: $(STAMP)
 	$(VENV)/bin/casf bench speed --json casf-demo/speed.json

@@ -62,6 +62,31 @@ def test_body_points_cover_every_moving_link_and_report_their_radii(robot):
     assert (denser.covering_radius[list(links)] < radii).all()  # more points, smaller gaps
 
 
+def test_body_points_lie_on_the_collision_hulls_where_mujoco_places_them(robot):
+    """Every body point on its link's collision hull as MuJoCo poses the geom (mesh vertices by geom_xpos/xmat).
+
+    Caught a geom rotation that was dropped (written into a copy): points up to 6 cm off the Panda's link4.
+    """
+    import mujoco
+    import trimesh
+
+    model = robot.mujoco_model()
+    data = mujoco.MjData(model)
+    q = random_q(robot, 1, 3)
+    data.qpos[:] = q[0].numpy()
+    mujoco.mj_kinematics(model, data)
+    points = robot.body_points(q)[0].numpy()
+    for link in set(robot.point_link.tolist()):
+        geoms = np.flatnonzero((model.geom_bodyid == link) & ((model.geom_contype > 0) | (model.geom_conaffinity > 0)))
+        if len(geoms) != 1 or model.geom_type[geoms[0]] != mujoco.mjtGeom.mjGEOM_MESH:
+            continue  # (a link of several geoms: its points lie on the union's surface, not on each hull)
+        g, mesh = geoms[0], model.geom_dataid[geoms[0]]
+        vert = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]].astype(np.float64)
+        hull = trimesh.Trimesh(vert @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]).convex_hull
+        off = np.abs(trimesh.proximity.signed_distance(hull, points[robot.point_link.numpy() == link]))
+        assert off.max() < 1e-6, f"link {robot.body_names[link]}: body points up to {off.max():.4f} m off the hull"
+
+
 def test_point_clearance_above_the_covering_radius_implies_mujoco_clearance(panda):
     """Random spheres near random poses: whenever every body point clears the inflated sphere, MuJoCo agrees."""
     g = torch.Generator().manual_seed(5)

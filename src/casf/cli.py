@@ -10,6 +10,8 @@ from pathlib import Path
 
 import torch
 
+from casf.cli_arm import add_arm_commands
+
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
@@ -444,6 +446,7 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="casf-demo")
     add_lasa_arguments(demo)
     demo.set_defaults(func=cmd_demo)
+    add_arm_commands(sub, bench, train)
     return parser
 
 

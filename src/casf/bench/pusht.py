@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from casf.bench.lasa import METHOD_PARAMS as LASA_RULE
+from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
 from casf.envs.pusht import PushTObstacleEnv, Scenario, pixel_fields
 from casf.handler import ConstraintHandler
@@ -94,14 +95,9 @@ def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int, obs: str
 
     The history repeats the first step before an episode's start; chunks repeat the last action after its end.
     """
-    observations, act = [], []
-    for o, states, actions in zip(step_observations(data, obs), data.states, data.actions):
-        t = states.shape[0]
-        steps = torch.arange(t)
-        observations.append(o[(steps[:, None] + torch.arange(1 - obs_horizon, 1)).clamp(min=0)])
-        future = actions[(steps[:, None] + torch.arange(pred_horizon - 1)).clamp(max=t - 1)]  # (T, T_p − 1, 2)
-        act.append(torch.cat([states[:, None, :2], future], dim=1))
-    return {"obs": torch.cat(observations), "action": torch.cat(act).float()}
+    windows = make_windows(step_observations(data, obs), data.actions, obs_horizon, pred_horizon,
+                           current=[states[:, :2] for states in data.states])
+    return {"obs": windows["obs"], "action": windows["action"].float()}
 
 
 def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,

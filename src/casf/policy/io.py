@@ -41,3 +41,10 @@ def load_policy(path: str | Path, map_location: str | torch.device = "cpu") -> S
             tensors[f"{name}.{bound}"] = getattr(norm, bound)
     load_state_into(policy, tensors, path)
     return policy.to(map_location).eval()
+
+
+def read_notes(path: str | Path) -> dict:
+    """The notes a policy was saved with (what it was trained for), without loading its weights."""
+    _, meta = load_checkpoint(path, KIND)
+    notes = meta.get("notes", {})
+    return notes if isinstance(notes, dict) else {}

@@ -55,8 +55,10 @@ def collision_surface(model, body: int):
             part = trimesh.creation.cylinder(radius=size[0], height=2.0 * size[1])
         else:
             raise ValueError(f"collision geom {g} of body {body} has type {kind}, which casf cannot sample points on")
+        rotation = np.zeros(9)  # (a slice of the pose would be a copy: mju_quat2Mat must write a contiguous array)
+        mujoco.mju_quat2Mat(rotation, model.geom_quat[g])
         pose = np.eye(4)
-        mujoco.mju_quat2Mat(pose[:3, :3].reshape(-1), model.geom_quat[g])
+        pose[:3, :3] = rotation.reshape(3, 3)
         pose[:3, 3] = model.geom_pos[g]
         parts.append(part.apply_transform(pose))
     return trimesh.util.concatenate(parts) if parts else None

@@ -51,10 +51,14 @@ def scene_fields(specs: list[dict]) -> list[DistanceField]:
     return [field_from_spec(spec, f"obstacles[{i}]") for i, spec in enumerate(specs)]
 
 
-def _add_geom(body, spec: dict, name: str) -> None:
+OBSTACLE_RGBA = [0.85, 0.3, 0.25, 0.6]
+VISUAL_RGBA = [0.55, 0.6, 0.7, 0.5]
+
+
+def _add_geom(body, spec: dict, name: str, collide: bool = True, rgba=OBSTACLE_RGBA) -> None:
     import mujoco
 
-    common = dict(name=name, contype=1, conaffinity=1, rgba=[0.85, 0.3, 0.25, 0.6])
+    common = dict(name=name, contype=int(collide), conaffinity=int(collide), rgba=rgba)
     kind = spec["type"]
     if kind == "sphere":
         body.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[float(spec["radius"]), 0, 0], pos=spec["center"], **common)
@@ -82,19 +86,37 @@ def add_obstacles(spec, specs: list[dict]) -> list[str]:
     return names
 
 
+def add_visuals(spec, specs: list[dict]) -> None:
+    """Add drawn, non-colliding geoms (task geometry), a floor and a light to a ``mujoco.MjSpec``."""
+    import mujoco
+
+    for i, visual in enumerate(specs):
+        _add_geom(spec.worldbody, visual, f"casf_visual_{i}", collide=False, rgba=VISUAL_RGBA)
+    spec.worldbody.add_geom(name="casf_floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2, 2, 0.01], pos=[0, 0, -0.3],
+                            contype=0, conaffinity=0, rgba=[0.9, 0.9, 0.88, 1])
+    spec.worldbody.add_light(pos=[0.5, 0.0, 2.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7])
+
+
 class MujocoScene:
     """The robot's MJCF with the obstacles added as world geoms; clearances by MuJoCo.
 
     Args:
         robot: the robot (its model file is reloaded through ``mujoco.MjSpec``).
         specs: obstacle specs (:func:`load_obstacles`).
+        visuals: drawn, non-colliding geoms in the same format (task geometry); with them the scene
+            also gets a floor and a light, for rendering.
+        edit: a function called with the ``mujoco.MjSpec`` before it is compiled (more bodies).
     """
 
-    def __init__(self, robot: Robot, specs: list[dict]):
+    def __init__(self, robot: Robot, specs: list[dict], visuals: list[dict] | None = None, edit=None):
         import mujoco
 
         spec = mujoco.MjSpec.from_file(str(robot.model_path))
         names = add_obstacles(spec, specs)
+        if visuals is not None:
+            add_visuals(spec, visuals)
+        if edit is not None:
+            edit(spec)
         self.model = spec.compile()
         self.data = mujoco.MjData(self.model)
         self.obstacles = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in names]

@@ -20,6 +20,18 @@ curvature (|d²x_i/ds²| <= 2 L_i ‖q̇‖₁², L_i the point's lever) and eve
 far, so every convex obstacle keeps every body point out for any number of active
 points and limits. That the *link surfaces* stay out, between points, rests on the
 covering radius (a point-wise inflation) and is measured against MuJoCo's distances.
+
+Redundancy (``escape`` = γ > 0, an extension beyond the paper). M⁻¹ only brakes: a link the
+policy drives straight into an obstacle stops, and the task stalls (as under a CBF-QP). An arm
+with more joints than its task needs can move the link clear without moving the end-effector:
+
+    q̇ = M⁻¹ v + γ ‖v‖ ρ_max N_ee p̂,   p̂ = Σ_ik ρ_ik m_ik / ‖Σ_ik ρ_ik m_ik‖,   N_ee = I − J_ee⁺ J_ee,
+
+with ρ_ik ∈ [0, 1] how blocked each workspace row is (0 far away, 1 at contact) and J_ee⁺ the
+damped pseudo-inverse of the end-effector's position Jacobian: at first order the end-effector's
+velocity is M⁻¹ v's, and the threatened links move away along the null space of the task. The
+barrier's step bound and checks are computed on this q̇ (the velocity executed), so the
+guarantee above is unchanged; the term only adds motion where the braking would stall.
 """
 
 from __future__ import annotations
@@ -34,6 +46,7 @@ from casf.robots.robot import Robot
 from casf.shaping.casf import CASF, DEFAULTS
 
 PULLBACKS = ("normal", "full")
+ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
 
 
@@ -55,13 +68,14 @@ class PullbackCASF(CASF):
             others only bound the step).
         pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
             paper's J_iᵀ M_x,i J_i with its identity; not with ``directional``).
+        escape: γ >= 0, the null-space escape speed as a fraction of ‖v‖ (module docstring; 0: off).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
-                 pullback: str = "normal", margin: float = 0.0, gate_width: float = 0.1, tangent_floor: float = 0.25,
-                 compile: bool = False):
+                 pullback: str = "normal", escape: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
+                 tangent_floor: float = 0.25, compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
         if pullback not in PULLBACKS:
@@ -90,3 +104,29 @@ class PullbackCASF(CASF):
             tangent_floor=tangent_floor, compile=compile,
         )
         self.robot = robot
+        if not escape >= 0.0:
+            raise ValueError(f"escape must be >= 0, got {escape}")
+        if escape and points == "ee":
+            raise ValueError("escape moves the body in the end-effector's null space: not with points='ee'")
+        self.escape = float(escape)
+        self.num_pair_rows = pairs
+
+    def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
+        """Batch last: q̇ = M⁻¹ v (+ the null-space escape) (Q, B) and the rows it was shaped by."""
+        rows, rho, c = self._metric_t(xt, vt)
+        ut = self._solve(vt, rows.n, rho, c)
+        if self.escape and self.num_pair_rows:
+            ut = ut + self._escape_t(xt, vt, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
+        return ut, rows
+
+    def _escape_t(self, xt: torch.Tensor, vt: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+        """γ ‖v‖ ρ_max N_ee p̂ (Q, B) from the pair rows' normals m (P, Q, B) and blocking ρ (P, B)."""
+        push = (rho[:, None] * m).sum(0)  # (Q, B)
+        size = push.norm(dim=0)
+        _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
+        eye = torch.eye(3, dtype=xt.dtype, device=xt.device)
+        pinv = jac.mT @ torch.linalg.inv(jac @ jac.mT + ESCAPE_DAMPING**2 * eye)  # (B, Q, 3)
+        p = (push / size.clamp_min(torch.finfo(xt.dtype).tiny)).T[..., None]  # (B, Q, 1)
+        null = (p - pinv @ (jac @ p))[..., 0].T  # (Q, B)
+        scale = self.escape * vt.norm(dim=0) * rho.amax(0) * (size > 0)
+        return scale * null

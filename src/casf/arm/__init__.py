@@ -1,0 +1,1 @@
+"""Manipulation under MuJoCo physics: tasks, the scripted expert, demonstrations, episodes."""

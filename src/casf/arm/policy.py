@@ -1,0 +1,77 @@
+"""Joint-space streaming flow policies for the arm tasks: config, training windows, training, loading.
+
+Observation per step: [q (Q), the task's features (F)] (:mod:`casf.arm.episode`), history 2;
+actions: joint-position targets, chunks of 16 starting at the measured q, 8 executed before
+replanning — the PushT layout, with joints for pixels.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from casf.arm.demos import ArmDemos
+from casf.data import make_windows
+from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
+from casf.policy.io import read_notes
+
+
+def arm_config(demos: ArmDemos, **overrides) -> SFPConfig:
+    """The SFP for an arm task (overrides: any :class:`SFPConfig` field)."""
+    obs_dim = demos.observations[0].shape[1]
+    base = dict(obs_dim=obs_dim, action_dim=demos.dof, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=3,
+                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0, steps_per_action=2)
+    return SFPConfig(**{**base, **overrides})
+
+
+def arm_windows(demos: ArmDemos, obs_horizon: int, pred_horizon: int) -> dict[str, torch.Tensor]:
+    """Windows: obs (N, T_o, Q + F), action (N, T_p, Q) = [q_i measured, target_i, …, target_{i+T_p−2}], float32."""
+    obs = [torch.from_numpy(o).float() for o in demos.observations]
+    windows = make_windows(obs, [torch.from_numpy(t).float() for t in demos.targets], obs_horizon, pred_horizon,
+                           current=[o[:, : demos.dof] for o in obs])
+    return windows
+
+
+JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
+FEATURE_SPAN = 0.1  # m: the same for the task's positions
+
+
+def widened_range(data: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+    """[lo, hi] (2, F) of data (N, F), each feature widened about its centre to at least ``span`` (F,).
+
+    A joint the demonstrations hardly move (the Panda's last joint: not at all) would otherwise be
+    normalised by a near-zero range: any deviation from its demonstrated value — a perturbed start,
+    a shaped detour — then reads as a huge normalised error and the policy diverges.
+    """
+    lo, hi = data.amin(0), data.amax(0)
+    mid, half = (lo + hi) / 2, torch.maximum((hi - lo) / 2, span / 2)
+    return torch.stack([mid - half, mid + half])
+
+
+def train_arm(demos: ArmDemos, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,
+              time_budget: float | None = None) -> StreamingFlowPolicy:
+    """Train (or continue, ``resume``) the task's SFP; checkpoints in ``out`` with the robot and task in the notes."""
+    windows = arm_windows(demos, config.obs_horizon, config.pred_horizon)
+    policy = StreamingFlowPolicy(config)
+    obs = torch.cat([torch.from_numpy(o) for o in demos.observations]).float()
+    targets = torch.cat([torch.from_numpy(t) for t in demos.targets]).float()
+    q, f = demos.dof, obs.shape[1] - demos.dof
+    policy.fit_normalizers(widened_range(obs, torch.tensor([JOINT_SPAN] * q + [FEATURE_SPAN] * f)),
+                           widened_range(targets, torch.full((q,), JOINT_SPAN)))
+    result = train_policy(policy, windows, out, resume=resume, progress=progress, time_budget=time_budget, save_every=1000,
+                          notes={"kind": "arm", "robot": demos.robot, "task": demos.task, "dt": demos.dt})
+    return result.policy
+
+
+def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPolicy:
+    """A trained arm policy (``policy.safetensors`` or its folder), checked to be for ``robot`` and ``task``."""
+    path = Path(path)
+    path = path / "policy.safetensors" if path.is_dir() else path
+    if not path.is_file():
+        raise FileNotFoundError(f"arm policy not found: {path} (train one with `casf train arm`)")
+    notes = read_notes(path)
+    if notes.get("kind") != "arm" or notes.get("robot") != robot or notes.get("task") != task:
+        raise ValueError(f"{path} is a policy for robot {notes.get('robot')!r}, task {notes.get('task')!r}; "
+                         f"wanted robot {robot!r}, task {task!r}")
+    return load_policy(path)

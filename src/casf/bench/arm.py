@@ -1,0 +1,183 @@
+"""The whole-body benchmark: joint-space SFPs under MuJoCo physics, every method, obstacles the policy never saw.
+
+Episode i has seed 100_000 + i (the i-th seed that admits a placement of the scenario): the task
+instance, the start (:func:`casf.arm.demos.start_configuration`) and the obstacle are functions of it, the same under
+every method. The policy streams joint targets; the handler shapes every integrator step in joint
+space (whole body, joint limits fused; ``ee-casf`` the end-effector alone); the arm tracks the
+targets under physics. MuJoCo judges: collision = any step with a negative distance between a
+robot collision geom and an obstacle. Deviation is measured against the unobstructed rollout of
+the same seed (no obstacle, no shaping).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from casf.arm.demos import expert_plans, start_configuration, task_origin
+from casf.arm.episode import EpisodeResult, run_episode
+from casf.arm.scenarios import place_obstacles
+from casf.arm.tasks import sample_task
+from casf.eval.metrics import masked_frechet
+from casf.methods import ROBOT_METHODS, make_handler
+from casf.policy import StreamingFlowPolicy
+from casf.robots import Robot
+from casf.robots.scene import scene_fields
+
+FIRST_SEED = 100_000
+BUDGET = 1.3  # episode length / the expert's plan length
+MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
+# the barrier variants use the arm's redundancy (PullbackCASF's null-space escape); the paper's
+# schedule is run as the paper has it
+METHOD_PARAMS = {"casf-barrier": {"escape": 1.0}, "casf-directional": {"escape": 1.0}}
+
+
+@dataclass
+class ArmEpisodes:
+    """Per method the episodes' results; the seeds, obstacles and the unobstructed reference rollouts."""
+
+    seeds: list[int]
+    obstacles: list[list[dict]]
+    results: dict[str, list[EpisodeResult]]
+    reference: list[EpisodeResult]
+
+
+def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = 2000) -> tuple[list[int], list[list[dict]]]:
+    """The first ``episodes`` seeds from FIRST_SEED whose scenario admits a placement, with their obstacles."""
+    seeds, obstacles, seed = [], [], FIRST_SEED
+    while len(seeds) < episodes:
+        if seed - FIRST_SEED >= max_seeds:
+            raise RuntimeError(f"only {len(seeds)} of {max_seeds} seeds admit a {scenario!r} placement for {task!r} on {robot.name}")
+        batch = list(range(seed, seed + episodes))
+        for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
+            if placed is not None and len(seeds) < episodes:
+                seeds.append(s)
+                obstacles.append(placed)
+        seed += episodes
+    return seeds, obstacles
+
+
+def policy_controller(policy: StreamingFlowPolicy, handler) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The streaming policy as an episode controller: observation (O,), q (Q,) -> the next joint target (Q,), float64."""
+    policy.reset()
+
+    def control(obs: np.ndarray, q: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            action = policy.act(torch.from_numpy(obs)[None], torch.from_numpy(q)[None], handler)
+        return action[0].numpy()
+
+    return control
+
+
+def episode_steps(robot: Robot, task: str, seed: int) -> int:
+    _, (plan,) = expert_plans(robot, task, [seed])
+    return int(round(BUDGET * (len(plan) - 1)))
+
+
+def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str, seeds: Sequence[int],
+               obstacles: Sequence[list[dict]], steps: Sequence[int], margin: float = MARGIN, progress: bool = True) -> list[EpisodeResult]:
+    """Every episode under one method."""
+    origin = task_origin(robot)
+    out = []
+    for seed, placed, n in tqdm(list(zip(seeds, obstacles, steps)), desc=method, disable=not progress, leave=False):
+        handler = None if method == "none" else make_handler(method, scene_fields(placed), robot=robot, margin=margin,
+                                                              **METHOD_PARAMS.get(method, {}))
+        instance = sample_task(task, origin, seed)
+        out.append(run_episode(robot, instance, placed, policy_controller(policy, handler), n, q0=start_configuration(robot, seed)))
+    return out
+
+
+def episode_metrics(result: EpisodeResult, reference: EpisodeResult, obstacles: list[dict], robot: Robot, dt: float) -> dict:
+    """One episode's numbers: MuJoCo clearance, success, end-effector path, deviation from the reference, limits, jerk."""
+    fields = scene_fields(obstacles)
+
+    def clearance(x: np.ndarray) -> np.ndarray:
+        if not fields:
+            return np.full(len(x), np.inf)
+        xt = torch.from_numpy(x)
+        return torch.stack([f(xt) for f in fields]).amin(0).numpy()
+
+    t = min(len(result.q), len(reference.q))
+    lower, upper = robot.joint_limits.lower.numpy(), robot.joint_limits.upper.numpy()
+    jerk = np.diff(result.q, n=3, axis=0) / dt**3
+    return {
+        "collision": bool(result.clearance.min() < 0), "min_clearance": float(result.clearance.min()),
+        "success": bool(result.success), "path_length": float(np.linalg.norm(np.diff(result.ee, axis=0), axis=1).sum()),
+        "deviation": float(masked_frechet(result.ee, reference.ee, clearance, delta=0.02)),
+        "joint_rms": float(np.sqrt(np.mean(np.sum((result.q[:t] - reference.q[:t]) ** 2, axis=1)))),
+        "joint_limit_violations": int(((result.q < lower) | (result.q > upper)).any(axis=1).sum()),
+        "jerk": float(np.mean(np.linalg.norm(jerk, axis=1))) if len(jerk) else 0.0,
+        "step_ms": float(1000 * result.step_seconds.mean()) if len(result.step_seconds) else 0.0,
+        "ee_min_distance": float(clearance(result.ee).min()),
+    }
+
+
+def summarise(rows: list[dict]) -> dict:
+    """The benchmark's columns over episodes."""
+    def mean(key):
+        values = [r[key] for r in rows if np.isfinite(r[key])]
+        return float(np.mean(values)) if values else float("nan")
+
+    return {"episodes": len(rows), "collision_rate": mean("collision"),
+            "max_penetration": float(max(0.0, -min(r["min_clearance"] for r in rows))),
+            "min_clearance": float(min(r["min_clearance"] for r in rows)), "success_rate": mean("success"),
+            "path_length": mean("path_length"), "deviation": mean("deviation"), "joint_rms": mean("joint_rms"),
+            "joint_limit_violations": int(sum(r["joint_limit_violations"] for r in rows)), "jerk": mean("jerk"),
+            "step_ms": mean("step_ms"), "ee_min_distance": float(min(r["ee_min_distance"] for r in rows))}
+
+
+def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,
+            methods: Sequence[str] = ROBOT_METHODS, margin: float = MARGIN, dt: float = 0.05,
+            log: Callable[[str], None] = print, progress: bool = True) -> tuple[list[dict], ArmEpisodes]:
+    """The benchmark rows (one per method) and every episode."""
+    seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
+    steps = [episode_steps(robot, task, s) for s in seeds]
+    policy = policy.double().eval()
+    reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
+    rows, results = [], {}
+    for method in methods:
+        began = time.perf_counter()
+        results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress)
+        per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
+        row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode),
+               "margin": margin if method != "none" else 0.0, "params": METHOD_PARAMS.get(method, {}),
+               "seconds": time.perf_counter() - began}
+        rows.append(row)
+        log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
+            f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
+            f"step {row['step_ms']:.1f} ms ({row['seconds']:.0f} s)")
+    return rows, ArmEpisodes(seeds, obstacles, results, reference)
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = ["| robot | task | scenario | method | collision rate | max penetration (mm) | min clearance (mm) | success | "
+             "EE path (m) | deviation (m) | joint RMS (rad) | limit violations | step (ms) |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for r in rows:
+        lines.append(f"| {r['robot']} | {r['task']} | {r['scenario']} | {r['method']} | {r['collision_rate']:.2f} | "
+                     f"{1000 * r['max_penetration']:.1f} | {1000 * r['min_clearance']:.1f} | {r['success_rate']:.2f} | "
+                     f"{r['path_length']:.2f} | {r['deviation']:.3f} | {r['joint_rms']:.3f} | {r['joint_limit_violations']} | "
+                     f"{r['step_ms']:.1f} |")
+    return "\n".join(lines)
+
+
+def save_trajectories(path, robot: Robot, task: str, scenario: str, runs: ArmEpisodes) -> None:
+    """``"<method>/q"`` (episodes, T, Q), NaN after an episode ends; also the reference, seeds and obstacles (JSON)."""
+    import json
+
+    def padded(results: list[EpisodeResult]) -> np.ndarray:
+        t = max(len(r.q) for r in results)
+        out = np.full((len(results), t, robot.dof), np.nan)
+        for i, r in enumerate(results):
+            out[i, : len(r.q)] = r.q
+        return out
+
+    arrays = {f"{m}/q": padded(rs) for m, rs in runs.results.items()}
+    arrays["reference/q"] = padded(runs.reference)
+    np.savez_compressed(path, **arrays, robot=robot.name, task=task, scenario=scenario, seeds=np.array(runs.seeds),
+                        obstacles=json.dumps(runs.obstacles))

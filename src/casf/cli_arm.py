@@ -1,0 +1,188 @@
+"""The arm commands of the `casf` command line: gen-demos, train arm, bench arm, run."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+ARM_ROBOTS = ("panda", "ur5e")
+# joint speed limits (rad/s) of the real arms, base to wrist
+VELOCITY_LIMITS = {"panda": (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), "ur5e": (3.1416,) * 6}
+
+
+def _robot(name: str):
+    from casf.robots import Robot
+
+    if name not in ARM_ROBOTS:
+        raise ValueError(f"unknown robot {name!r}; the arm tasks have {', '.join(ARM_ROBOTS)}")
+    return Robot.load(name)
+
+
+def _task(name: str) -> str:
+    from casf.arm.tasks import TASKS
+
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; choose from {', '.join(TASKS)}")
+    return name
+
+
+def cmd_gen_demos(args) -> None:
+    from tqdm.auto import tqdm
+
+    from casf.arm.demos import generate_demos, save_demos
+
+    robot, task = _robot(args.robot), _task(args.task)
+    bar = tqdm(total=args.count, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
+
+    def progress(kept: int, attempts: int) -> None:
+        bar.n = kept
+        bar.set_postfix(attempts=attempts)
+        bar.refresh()
+
+    demos = generate_demos(robot, task, args.count, seed=args.seed, progress=progress)
+    bar.close()
+    out = args.out or f"{args.robot}_{task}.safetensors"
+    print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations kept of {demos.attempts} expert replays")
+
+
+def cmd_train_arm(args) -> None:
+    from casf.arm.demos import load_demos
+    from casf.arm.policy import arm_config, train_arm
+
+    demos = load_demos(args.demos)
+    if demos.robot != args.robot or demos.task != args.task:
+        raise ValueError(f"{args.demos} holds {demos.robot}/{demos.task} demonstrations, not {args.robot}/{args.task}")
+    overrides = {k: v for k, v in (("steps", args.steps), ("hidden", args.hidden), ("seed", args.seed)) if v is not None}
+    policy = train_arm(demos, args.out, arm_config(demos, **overrides), resume=args.resume, progress=not args.no_progress,
+                       time_budget=args.time_budget)
+    print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")
+
+
+def cmd_bench_arm(args) -> None:
+    if args.plots or args.video:
+        os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
+    from casf.arm.policy import load_arm_policy
+    from casf.bench.arm import format_table, run_arm, save_trajectories
+    from casf.bench.report import write_report
+    from casf.methods import ROBOT_METHODS
+
+    robot, task = _robot(args.robot), _task(args.task)
+    if args.scenario not in ("free", "ee", "body") and not Path(args.scenario).is_file():
+        raise ValueError(f"unknown scenario {args.scenario!r}: free, ee, body, or a scene JSON file")
+    methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
+    unknown = [m for m in methods if m not in ROBOT_METHODS]
+    if unknown:
+        raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
+    policy = load_arm_policy(args.policy, args.robot, task)
+    rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
+                         log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress)
+    print(format_table(rows))
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task='arm', seeds=runs.seeds)}")
+    if args.trajectories:
+        save_trajectories(args.trajectories, robot, task, args.scenario, runs)
+        print(f"wrote {args.trajectories}")
+    if args.plots or args.video:
+        from casf.plots.arm_rollouts import plot_arm_rollouts
+
+        for path in plot_arm_rollouts(robot, task, args.scenario, runs, Path(args.plots or "."), video=args.video):
+            print(f"wrote {path}")
+
+
+def cmd_run(args) -> None:
+    from casf.arm.demos import start_configuration, task_origin
+    from casf.arm.policy import load_arm_policy
+    from casf.arm.sim import ArmSim
+    from casf.arm.tasks import TaskProgress, sample_task
+    from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
+    from casf.methods import make_handler
+    from casf.robots.scene import load_obstacles, scene_fields
+
+    robot, task = _robot(args.robot), _task(args.task)
+    if bool(args.host) == bool(args.sim):
+        raise ValueError("give exactly one of --host IP (a real arm) and --sim (MuJoCo behind the same interface)")
+    policy = load_arm_policy(args.policy, args.robot, task).double()
+    scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}
+    if args.scene and not isinstance(scene, dict):
+        raise ValueError(f"{args.scene}: a scene is {{\"obstacles\": [...], \"features\": [...]}}")
+    obstacles = load_obstacles(scene) if scene.get("obstacles") else []
+    progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
+    features = scene.get("features")
+    observe_features = (lambda: list(features)) if features is not None else progress.features
+    handler = None if args.method == "none" else make_handler(args.method, scene_fields(obstacles), robot=robot, margin=args.margin)
+    dt = 0.05  # the policies' control period
+    if args.sim:
+        sim = ArmSim(robot, obstacles, visuals=progress.instance.geoms, dt=dt)
+        sim.reset(start_configuration(robot, args.seed))
+        control = receive = SimRTDE(sim)
+    else:
+        control, receive = connect_ur(args.host)
+    settings = ServoSettings(rate_hz=1.0 / dt, max_steps=args.steps, velocity_limits=VELOCITY_LIMITS[args.robot])
+
+    def observe(q):
+        import numpy as np
+
+        return np.concatenate([q, observe_features()])
+
+    result = StreamingController(policy, handler, control, receive, observe, settings).run()
+    print(f"{result.reason.value}: {result.message}")
+    if args.sim:
+        print(f"MuJoCo clearance at the end: {1000 * sim.clearance():.1f} mm")
+    if result.reason.value != "finished":
+        sys.exit(1)
+
+
+def add_arm_commands(sub, bench, train) -> None:
+    """Register gen-demos, train arm, bench arm and run on the main parser's sub-command groups."""
+    gen = sub.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
+    gen.add_argument("--robot", default="panda", help="panda or ur5e")
+    gen.add_argument("--task", default="pillar", help="pillar, shelf, saw, hammer")
+    gen.add_argument("--count", type=int, default=50, help="successful demonstrations to keep")
+    gen.add_argument("--out", help="the .safetensors (default ROBOT_TASK.safetensors)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument("--no-progress", action="store_true")
+    gen.set_defaults(func=cmd_gen_demos)
+
+    arm_train = train.add_parser("arm", help="a joint-space SFP on generated demonstrations (resumable)")
+    arm_train.add_argument("--robot", default="panda")
+    arm_train.add_argument("--task", default="pillar")
+    arm_train.add_argument("--demos", required=True, help="from `casf gen-demos`")
+    arm_train.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
+    arm_train.add_argument("--steps", type=int, help="training steps (default 3,000)")
+    arm_train.add_argument("--hidden", type=int)
+    arm_train.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
+    arm_train.add_argument("--resume", action="store_true")
+    arm_train.add_argument("--seed", type=int)
+    arm_train.add_argument("--no-progress", action="store_true")
+    arm_train.set_defaults(func=cmd_train_arm)
+
+    arm = bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
+    arm.add_argument("--robot", default="panda")
+    arm.add_argument("--task", default="pillar")
+    arm.add_argument("--policy", required=True, help="from `casf train arm` (folder or .safetensors)")
+    arm.add_argument("--scenario", default="body", help="free, ee, body, or a scene JSON file")
+    arm.add_argument("--episodes", type=int, default=50)
+    arm.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
+    arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")
+    arm.add_argument("--json")
+    arm.add_argument("--plots", help="folder for the end-effector paths, the swept-robot overlays (and GIFs with --video)")
+    arm.add_argument("--trajectories", help="save every joint trajectory to this .npz")
+    arm.add_argument("--video", action="store_true", help="a GIF of the first episode per method")
+    arm.add_argument("--no-progress", action="store_true")
+    arm.set_defaults(func=cmd_bench_arm)
+
+    run = sub.add_parser("run", help="stream a policy to an arm: a real UR through ur-rtde (--host) or MuJoCo (--sim)")
+    run.add_argument("--robot", default="ur5e")
+    run.add_argument("--task", default="pillar")
+    run.add_argument("--policy", required=True)
+    run.add_argument("--scene", help='JSON {"obstacles": [...], "features": [the task\'s positions as the policy observes them]}')
+    run.add_argument("--host", help="the robot controller's IP address (needs casf[ur])")
+    run.add_argument("--sim", action="store_true", help="MuJoCo behind the same RTDE interface")
+    run.add_argument("--method", default="casf-barrier", help="the handler (none to disable shaping)")
+    run.add_argument("--margin", type=float, default=0.01)
+    run.add_argument("--steps", type=int, default=200, help="control periods (20 Hz)")
+    run.add_argument("--seed", type=int, default=100_000, help="the simulated task instance and start")
+    run.set_defaults(func=cmd_run)
+

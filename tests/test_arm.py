@@ -1,0 +1,137 @@
+"""Manipulation under MuJoCo physics: the expert's demonstrations, the tracking controller, the scenarios,
+short benchmark episodes per robot, the `casf` arm commands and their errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from casf.arm.demos import expert_plans, generate_demos, load_demos, save_demos
+from casf.arm.policy import arm_config, load_arm_policy, train_arm
+from casf.arm.scenarios import EE_CLEAR, place_obstacles
+from casf.arm.sim import ArmSim
+from casf.arm.tasks import TASKS
+from casf.bench.arm import episode_seeds, run_arm, save_trajectories
+from casf.cli import main
+from casf.robots import Robot
+
+ROWS = ("robot", "task", "scenario", "method", "episodes", "collision_rate", "max_penetration", "min_clearance", "success_rate",
+        "path_length", "deviation", "joint_limit_violations", "step_ms")
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return Robot.load("panda")
+
+
+@pytest.fixture(scope="module")
+def ur5e():
+    return Robot.load("ur5e")
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(panda, tmp_path_factory):
+    """A Panda hammer policy trained for a few hundred steps on 6 demonstrations: (policy folder, demos path)."""
+    folder = tmp_path_factory.mktemp("arm")
+    demos = generate_demos(panda, "hammer", count=6)
+    path = save_demos(demos, folder / "demos.safetensors")
+    train_arm(demos, folder / "policy", arm_config(demos, steps=300, hidden=64, depth=2, warmup_steps=20), progress=False)
+    return folder / "policy", path
+
+
+@pytest.mark.parametrize("task", TASKS)
+def test_the_scripted_expert_succeeds_on_every_task_under_physics(panda, task):
+    demos = generate_demos(panda, task, count=2)
+    assert demos.attempts == 2 and len(demos.seeds) == 2  # each kept replay succeeded (run_episode judges)
+    for q in demos.targets:
+        assert np.isfinite(q).all() and q.shape[1] == 7
+        assert np.abs(np.diff(q, axis=0)).max() < 0.2  # joint targets move smoothly (IK warm-started along the path)
+
+
+def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
+    demos = generate_demos(ur5e, "pillar", count=2, seed=1)
+    loaded = load_demos(save_demos(demos, tmp_path / "d.safetensors"))
+    assert (loaded.robot, loaded.task, loaded.seeds) == ("ur5e", "pillar", demos.seeds)
+    for a, b in zip(loaded.targets, demos.targets):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="checkpoint"):
+        load_demos(tmp_path / "missing.safetensors")
+
+
+def test_the_computed_torque_controller_tracks_a_ramp(panda):
+    sim = ArmSim(panda, [])
+    sim.reset(panda.home.numpy())
+    target = panda.home.numpy().copy()
+    for _ in range(20):
+        target[1] += 0.02  # 0.4 rad/s on the shoulder
+        sim.command(target)
+        sim.step()
+    assert np.abs(sim.q() - target).max() < 0.01
+    with pytest.raises(ValueError, match="finite"):
+        sim.command(np.full(7, np.nan))
+
+
+def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(panda):
+    seeds, placed = episode_seeds(panda, "pillar", "body", 4)  # the first seeds that admit a placement
+    assert len(set(seeds)) == 4 and min(seeds) >= 100_000
+    _, plans = expert_plans(panda, "pillar", seeds)
+    for obstacles, plan in zip(placed, plans):
+        assert len(obstacles) == 1
+        centre, radius = torch.tensor(obstacles[0]["center"], dtype=torch.float64), obstacles[0]["radius"]
+        q = torch.from_numpy(plan)
+        ee_gap = ((panda.ee_point(q) - centre).norm(dim=-1) - radius).min()
+        body_gap = ((panda.body_points(q) - centre).norm(dim=-1) - radius).min()
+        assert ee_gap >= EE_CLEAR and body_gap < 0  # following the expert, a link runs into it; the hand never comes near
+    ee_placed = place_obstacles(panda, "pillar", "ee", seeds[:1])[0]
+    plan_ee = panda.ee_point(torch.from_numpy(plans[0]))
+    assert ((plan_ee - torch.tensor(ee_placed[0]["center"], dtype=torch.float64)).norm(dim=-1) < ee_placed[0]["radius"]).any()
+
+
+def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(panda, tiny_policy, tmp_path):
+    policy = load_arm_policy(tiny_policy[0], "panda", "hammer")
+    rows, runs = run_arm(panda, "hammer", "body", policy, episodes=1, methods=["none", "casf-barrier", "cbf"], progress=False,
+                         log=lambda line: None)
+    for row in rows:
+        assert set(ROWS) <= set(row) and all(np.isfinite(row[k]) for k in ROWS[4:] if k != "deviation")
+    assert rows[0]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
+    save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
+    data = np.load(tmp_path / "t.npz")
+    assert data["casf-barrier/q"].shape[0] == 1 and data["casf-barrier/q"].shape[2] == 7
+    assert str(data["robot"]) == "panda" and json.loads(str(data["obstacles"]))[0][0]["type"] == "sphere"
+
+
+def test_one_ur5e_episode_end_to_end(ur5e, tmp_path):
+    demos = generate_demos(ur5e, "hammer", count=3)
+    policy = train_arm(demos, tmp_path / "p", arm_config(demos, steps=50, hidden=32, depth=1, warmup_steps=5), progress=False)
+    rows, runs = run_arm(ur5e, "hammer", "free", policy, episodes=1, methods=["casf-barrier"], progress=False, log=lambda line: None)
+    assert rows[0]["collision_rate"] == 0 and runs.results["casf-barrier"][0].q.shape[1] == 6
+
+
+def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, capsys):
+    policy, demos = tiny_policy
+    bad_scene = tmp_path / "bad.json"
+    bad_scene.write_text("{not json")
+    cases = [
+        (["gen-demos", "--task", "juggle"], "unknown task 'juggle'"),
+        (["gen-demos", "--robot", "kuka"], "unknown robot 'kuka'"),
+        (["train", "arm", "--robot", "ur5e", "--task", "hammer", "--demos", str(demos), "--out", str(tmp_path / "x")],
+         "holds panda/hammer demonstrations"),
+        (["bench", "arm", "--robot", "ur5e", "--task", "hammer", "--policy", str(policy)], "policy for robot 'panda'"),
+        (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", str(bad_scene)], "not valid JSON"),
+        (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", "nowhere"], "unknown scenario"),
+        (["run", "--robot", "panda", "--task", "hammer", "--policy", str(policy)], "exactly one of --host"),
+    ]
+    for argv, message in cases:
+        with pytest.raises(SystemExit) as stop:
+            main(argv)
+        err = capsys.readouterr().err
+        assert stop.value.code == 2 and message in err and err.count("\n") == 1, (argv, err)
+
+
+def test_casf_run_streams_to_the_simulated_arm_through_the_rtde_interface(tiny_policy, capsys):
+    main(["run", "--robot", "panda", "--task", "hammer", "--policy", str(tiny_policy[0]), "--sim", "--steps", "10"])
+    out = capsys.readouterr().out
+    assert "finished: 10 steps at 20 Hz" in out and "MuJoCo clearance" in out
