@@ -94,9 +94,10 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
     policy = load_arm_policy(tiny_policy[0], "panda", "hammer")
     rows, runs = run_arm(panda, "hammer", "body", policy, episodes=1, methods=["none", "casf-barrier", "cbf"], progress=False,
                          log=lambda line: None)
+    assert [r["method"] for r in rows] == ["none", "none", "casf-barrier", "cbf"] and rows[0]["scenario"] == "free (reference)"
     for row in rows:
         assert set(ROWS) <= set(row) and all(np.isfinite(row[k]) for k in ROWS[4:] if k != "deviation")
-    assert rows[0]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
+    assert rows[1]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
     save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
     data = np.load(tmp_path / "t.npz")
     assert data["casf-barrier/q"].shape[0] == 1 and data["casf-barrier/q"].shape[2] == 7
@@ -107,7 +108,7 @@ def test_one_ur5e_episode_end_to_end(ur5e, tmp_path):
     demos = generate_demos(ur5e, "hammer", count=3)
     policy = train_arm(demos, tmp_path / "p", arm_config(demos, steps=50, hidden=32, depth=1, warmup_steps=5), progress=False)
     rows, runs = run_arm(ur5e, "hammer", "free", policy, episodes=1, methods=["casf-barrier"], progress=False, log=lambda line: None)
-    assert rows[0]["collision_rate"] == 0 and runs.results["casf-barrier"][0].q.shape[1] == 6
+    assert rows[1]["collision_rate"] == 0 and runs.results["casf-barrier"][0].q.shape[1] == 6
 
 
 def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, capsys):

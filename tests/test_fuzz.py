@@ -212,7 +212,9 @@ def robot_handlers():
     robot = Robot.load("panda")
     elbow = robot.body_points(robot.home[None])[0, 50]
     fields = [Sphere(elbow.tolist(), 0.08), Box([0.5, 0.0, 0.3], [0.05, 0.05, 0.05])]
-    return robot, {name: make_handler(name, fields, robot=robot) for name in ROBOT_METHODS}
+    handlers = {name: make_handler(name, fields, robot=robot) for name in ROBOT_METHODS}
+    handlers["casf-directional, escape"] = make_handler("casf-directional", fields, robot=robot, escape=6.0)
+    return robot, handlers
 
 
 @settings(max_examples=40, deadline=None, derandomize=True)

@@ -126,8 +126,8 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     ee_clearance = (panda.ee_point(q) - target).norm(dim=-1) - 0.06
     assert len(q) > 100 and ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees it
     results = {}
-    for name in ("none", "ee-casf", "casf-barrier"):
-        shaper = make_handler(name, scene_fields(specs), robot=panda)
+    for name, params in (("none", {}), ("ee-casf", {}), ("casf-barrier", {}), ("escape", {"escape": 6.0})):
+        shaper = make_handler("casf-barrier" if name == "escape" else name, scene_fields(specs), robot=panda, **params)
         lowest = np.full(len(q), np.inf)
         for q_t, _ in push_elbow(panda, shaper, q.clone(), link, target, 80):
             lowest = np.minimum(lowest, scene.clearance(q_t.numpy()))
@@ -135,6 +135,31 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["none"] < 0).mean() > 0.9  # the push really drives the elbow in
     assert (results["ee-casf"] < 0).mean() > 0.9  # the end-effector-only filter does not see it
     assert (results["casf-barrier"] > 0).all(), results["casf-barrier"].min()
+    assert (results["escape"] > 0).all(), results["escape"].min()  # the null-space escape keeps the guarantee
+
+
+def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_does_not_approach(panda):
+    """Pushed straight at the obstacle the plain shaper stalls (q̇ ≈ 0); with the escape the arm moves, and the
+    blocked point still does not approach (M⁻¹ brakes the sum). (What moves is measured, not designed: here
+    mostly the wrist — M⁻¹ brakes the escape's elbow part, and the rest of it is no longer in the null space.)"""
+    specs, link = elbow_scene(panda)
+    target = torch.tensor(specs[0]["center"], dtype=F64)
+    q = panda.home[None] + 0.0
+    sel = panda.point_link == link
+    plain = make_handler("casf-directional", scene_fields(specs), robot=panda)
+    for _ in range(60):  # walk the elbow up to the obstacle with the plain shaper
+        x, jac = panda.points_and_jacobians(q)
+        push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
+        q, _ = plain.euler_step(q, push / push.norm(), 0.02)
+    escape = make_handler("casf-directional", scene_fields(specs), robot=panda, escape=6.0)
+    push = push / push.norm()
+    u_plain, u_escape = plain(q, push), escape(q, push)
+    assert u_plain.norm() < 0.25 < u_escape.norm()  # stalled vs moving
+    x, jac = panda.points_and_jacobians(q)
+    d = (x[0, sel] - target).norm(dim=-1)
+    nearest = d.argmin()
+    normal = (x[0, sel][nearest] - target) / d[nearest]
+    assert float(normal @ (jac[0, sel][nearest] @ u_escape[0])) > -1e-4  # the blocked point does not approach
 
 
 def test_joint_limits_are_never_crossed(panda):

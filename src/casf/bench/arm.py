@@ -32,9 +32,10 @@ from casf.robots.scene import scene_fields
 FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
-# the barrier variants use the arm's redundancy (PullbackCASF's null-space escape); the paper's
-# schedule is run as the paper has it
-METHOD_PARAMS = {"casf-barrier": {"escape": 1.0}, "casf-directional": {"escape": 1.0}}
+# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape), γ chosen on seeds
+# 200,000+ (Panda pillar, body: 0/16 successes at γ = 0, 1/16 at 2, 4/16 at 4, 7/16 at 6, 2/16 at 8, 1/16 at 12),
+# never on the benchmark's seeds; the paper's schedule runs as the paper has it.
+METHOD_PARAMS = {"casf-barrier": {"escape": 6.0}, "casf-directional": {"escape": 6.0}}
 
 
 @dataclass
@@ -47,11 +48,12 @@ class ArmEpisodes:
     reference: list[EpisodeResult]
 
 
-def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = 2000) -> tuple[list[int], list[list[dict]]]:
-    """The first ``episodes`` seeds from FIRST_SEED whose scenario admits a placement, with their obstacles."""
-    seeds, obstacles, seed = [], [], FIRST_SEED
+def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = 2000,
+                  first_seed: int = FIRST_SEED) -> tuple[list[int], list[list[dict]]]:
+    """The first ``episodes`` seeds from ``first_seed`` whose scenario admits a placement, with their obstacles."""
+    seeds, obstacles, seed = [], [], first_seed
     while len(seeds) < episodes:
-        if seed - FIRST_SEED >= max_seeds:
+        if seed - first_seed >= max_seeds:
             raise RuntimeError(f"only {len(seeds)} of {max_seeds} seeds admit a {scenario!r} placement for {task!r} on {robot.name}")
         batch = list(range(seed, seed + episodes))
         for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
@@ -134,19 +136,22 @@ def summarise(rows: list[dict]) -> dict:
 def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,
             methods: Sequence[str] = ROBOT_METHODS, margin: float = MARGIN, dt: float = 0.05,
             log: Callable[[str], None] = print, progress: bool = True) -> tuple[list[dict], ArmEpisodes]:
-    """The benchmark rows (one per method) and every episode."""
+    """The benchmark rows (the unobstructed reference first, then one per method) and every episode."""
     seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.double().eval()
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
-    rows, results = [], {}
+    free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference])
+    rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0}]
+    log(f"unobstructed reference: success {free['success_rate']:.2f} over {len(seeds)} episodes")
+    results = {}
     for method in methods:
         began = time.perf_counter()
         results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress)
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
         row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode),
-               "margin": margin if method != "none" else 0.0, "params": METHOD_PARAMS.get(method, {}),
-               "seconds": time.perf_counter() - began}
+               "margin": margin if method != "none" else 0.0,
+               "params": METHOD_PARAMS.get(method, {}), "seconds": time.perf_counter() - began}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "

@@ -23,15 +23,21 @@ covering radius (a point-wise inflation) and is measured against MuJoCo's distan
 
 Redundancy (``escape`` = γ > 0, an extension beyond the paper). M⁻¹ only brakes: a link the
 policy drives straight into an obstacle stops, and the task stalls (as under a CBF-QP). An arm
-with more joints than its task needs can move the link clear without moving the end-effector:
+with more joints than its task needs can move the link clear without moving the end-effector.
+The escape joins the nominal velocity before the metric acts:
 
-    q̇ = M⁻¹ v + γ ‖v‖ ρ_max N_ee p̂,   p̂ = Σ_ik ρ_ik m_ik / ‖Σ_ik ρ_ik m_ik‖,   N_ee = I − J_ee⁺ J_ee,
+    q̇ = M⁻¹ (v + γ ‖v‖ ρ_max N_ee p̂),   p̂ = Σ_ik ρ_ik m_ik / ‖Σ_ik ρ_ik m_ik‖,   N_ee = I − J_ee⁺ J_ee,
 
 with ρ_ik ∈ [0, 1] how blocked each workspace row is (0 far away, 1 at contact) and J_ee⁺ the
-damped pseudo-inverse of the end-effector's position Jacobian: at first order the end-effector's
-velocity is M⁻¹ v's, and the threatened links move away along the null space of the task. The
-barrier's step bound and checks are computed on this q̇ (the velocity executed), so the
-guarantee above is unchanged; the term only adds motion where the braking would stall.
+damped pseudo-inverse of the end-effector's position Jacobian. M⁻¹ brakes whatever the push
+approaches, so the step bound, the end-of-step checks and the guarantee above hold as for any
+nominal v (tested against MuJoCo). What the push achieves is measured, not designed: M⁻¹ brakes
+its part along the blocked rows, and the rest, no longer in the null space, moves the other joints
+(at a stalled Panda elbow mostly the wrist, and with it the hand), which unsticks the stall: on
+the Panda pillar task with an obstacle across the elbow (seeds 200,000+), task successes 0/16
+without it, 7/16 (barrier) and 12/16 (directional) with γ = 6, no collisions by MuJoCo.
+(Added after M⁻¹ instead, the push ran into other rows unbraked and the Euler steps collapsed:
+147 sub-steps per control step.)
 """
 
 from __future__ import annotations
@@ -68,7 +74,7 @@ class PullbackCASF(CASF):
             others only bound the step).
         pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
             paper's J_iᵀ M_x,i J_i with its identity; not with ``directional``).
-        escape: γ >= 0, the null-space escape speed as a fraction of ‖v‖ (module docstring; 0: off).
+        escape: γ >= 0, the null-space escape speed as a fraction of ‖v‖ (module docstring; 0: off, the paper's form).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
@@ -112,12 +118,13 @@ class PullbackCASF(CASF):
         self.num_pair_rows = pairs
 
     def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
-        """Batch last: q̇ = M⁻¹ v (+ the null-space escape) (Q, B) and the rows it was shaped by."""
+        """Batch last: q̇ = M⁻¹ (v + the null-space escape) (Q, B) and the rows it was shaped by."""
         rows, rho, c = self._metric_t(xt, vt)
-        ut = self._solve(vt, rows.n, rho, c)
         if self.escape and self.num_pair_rows:
-            ut = ut + self._escape_t(xt, vt, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
-        return ut, rows
+            vt = vt + self._escape_t(xt, vt, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
+            if self.directional:
+                rho, c = self._gains_t(rows, vt)
+        return self._solve(vt, rows.n, rho, c), rows
 
     def _escape_t(self, xt: torch.Tensor, vt: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
         """γ ‖v‖ ρ_max N_ee p̂ (Q, B) from the pair rows' normals m (P, Q, B) and blocking ρ (P, B)."""
