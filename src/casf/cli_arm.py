@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+import numpy as np
+
 ARM_ROBOTS = ("panda", "ur5e")
 # joint speed limits (rad/s) of the real arms, base to wrist
 VELOCITY_LIMITS = {"panda": (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), "ur5e": (3.1416,) * 6}
@@ -122,8 +124,6 @@ def cmd_run(args) -> None:
     settings = ServoSettings(rate_hz=1.0 / dt, max_steps=args.steps, velocity_limits=VELOCITY_LIMITS[args.robot])
 
     def observe(q):
-        import numpy as np
-
         return np.concatenate([q, observe_features()])
 
     result = StreamingController(policy, handler, control, receive, observe, settings).run()
@@ -134,11 +134,15 @@ def cmd_run(args) -> None:
         sys.exit(1)
 
 
+def _robot_and_task(parser, robot: str = "panda") -> None:
+    parser.add_argument("--robot", default=robot, help="panda or ur5e")
+    parser.add_argument("--task", default="pillar", help="pillar, shelf, saw or hammer")
+
+
 def add_arm_commands(sub, bench, train) -> None:
     """Register gen-demos, train arm, bench arm and run on the main parser's sub-command groups."""
     gen = sub.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
-    gen.add_argument("--robot", default="panda", help="panda or ur5e")
-    gen.add_argument("--task", default="pillar", help="pillar, shelf, saw, hammer")
+    _robot_and_task(gen)
     gen.add_argument("--count", type=int, default=50, help="successful demonstrations to keep")
     gen.add_argument("--out", help="the .safetensors (default ROBOT_TASK.safetensors)")
     gen.add_argument("--seed", type=int, default=0)
@@ -146,8 +150,7 @@ def add_arm_commands(sub, bench, train) -> None:
     gen.set_defaults(func=cmd_gen_demos)
 
     arm_train = train.add_parser("arm", help="a joint-space SFP on generated demonstrations (resumable)")
-    arm_train.add_argument("--robot", default="panda")
-    arm_train.add_argument("--task", default="pillar")
+    _robot_and_task(arm_train)
     arm_train.add_argument("--demos", required=True, help="from `casf gen-demos`")
     arm_train.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
     arm_train.add_argument("--steps", type=int, help="training steps (default 3,000)")
@@ -159,8 +162,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm_train.set_defaults(func=cmd_train_arm)
 
     arm = bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
-    arm.add_argument("--robot", default="panda")
-    arm.add_argument("--task", default="pillar")
+    _robot_and_task(arm)
     arm.add_argument("--policy", required=True, help="from `casf train arm` (folder or .safetensors)")
     arm.add_argument("--scenario", default="body", help="free, ee, body, or a scene JSON file")
     arm.add_argument("--episodes", type=int, default=50)
@@ -174,8 +176,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.set_defaults(func=cmd_bench_arm)
 
     run = sub.add_parser("run", help="stream a policy to an arm: a real UR through ur-rtde (--host) or MuJoCo (--sim)")
-    run.add_argument("--robot", default="ur5e")
-    run.add_argument("--task", default="pillar")
+    _robot_and_task(run, robot="ur5e")
     run.add_argument("--policy", required=True)
     run.add_argument("--scene", help='JSON {"obstacles": [...], "features": [the task\'s positions as the policy observes them]}')
     run.add_argument("--host", help="the robot controller's IP address (needs casf[ur])")

@@ -19,7 +19,7 @@ import torch
 
 from casf.arm.episode import run_episode
 from casf.arm.ik import ik_track
-from casf.arm.tasks import FEATURE_DIM, TASKS, expert_path, sample_task
+from casf.arm.tasks import TASKS, expert_path, sample_task
 from casf.checkpoint import load_checkpoint, save_checkpoint
 from casf.robots import Robot
 
@@ -108,7 +108,7 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
     tensors = {"observations": torch.from_numpy(np.concatenate(demos.observations)),
                "targets": torch.from_numpy(np.concatenate(demos.targets)), "episode_ends": torch.from_numpy(ends)}
     meta = {"robot": demos.robot, "task": demos.task, "dt": demos.dt, "seeds": demos.seeds, "attempts": demos.attempts,
-            "features": FEATURE_DIM[demos.task]}
+            "features": demos.observations[0].shape[1] - demos.dof}
     return save_checkpoint(path, tensors, meta, DEMOS_KIND)
 
 

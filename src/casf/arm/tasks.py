@@ -110,9 +110,6 @@ def expert_path(instance: TaskInstance, dt: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-FEATURE_DIM = {"pillar": 3, "shelf": 6, "saw": 3, "hammer": 3}
-
-
 class TaskProgress:
     """What an episode has achieved so far, fed the end-effector position after every control step.
 

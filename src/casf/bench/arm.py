@@ -19,10 +19,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from casf.arm.demos import expert_plans, start_configuration, task_origin
+from casf.arm.demos import DT, start_configuration, task_origin
 from casf.arm.episode import EpisodeResult, run_episode
 from casf.arm.scenarios import place_obstacles
-from casf.arm.tasks import sample_task
+from casf.arm.tasks import expert_path, sample_task
+from casf.bench.lasa import clearance_function
 from casf.eval.metrics import masked_frechet
 from casf.methods import ROBOT_METHODS, make_handler
 from casf.policy import StreamingFlowPolicy
@@ -76,9 +77,9 @@ def policy_controller(policy: StreamingFlowPolicy, handler) -> Callable[[np.ndar
     return control
 
 
-def episode_steps(robot: Robot, task: str, seed: int) -> int:
-    _, (plan,) = expert_plans(robot, task, [seed])
-    return int(round(BUDGET * (len(plan) - 1)))
+def episode_steps(robot: Robot, task: str, seed: int, dt: float = DT) -> int:
+    """BUDGET × the expert's number of control steps for this seed (its end-effector path; no IK needed)."""
+    return round(BUDGET * (len(expert_path(sample_task(task, task_origin(robot), seed), dt)) - 1))
 
 
 def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str, seeds: Sequence[int],
@@ -96,13 +97,7 @@ def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str
 
 def episode_metrics(result: EpisodeResult, reference: EpisodeResult, obstacles: list[dict], robot: Robot, dt: float) -> dict:
     """One episode's numbers: MuJoCo clearance, success, end-effector path, deviation from the reference, limits, jerk."""
-    fields = scene_fields(obstacles)
-
-    def clearance(x: np.ndarray) -> np.ndarray:
-        if not fields:
-            return np.full(len(x), np.inf)
-        xt = torch.from_numpy(x)
-        return torch.stack([f(xt) for f in fields]).amin(0).numpy()
+    clearance = clearance_function(scene_fields(obstacles)) if obstacles else (lambda x: np.full(len(x), np.inf))
 
     t = min(len(result.q), len(reference.q))
     lower, upper = robot.joint_limits.lower.numpy(), robot.joint_limits.upper.numpy()

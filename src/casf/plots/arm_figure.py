@@ -27,6 +27,8 @@ import numpy as np
 from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 
+from casf.plots.files import save_figure
+
 OBSTACLE_COLOR = (0.85, 0.3, 0.25)
 EXTRA_COLOR = (0.45, 0.55, 0.7)
 REFERENCE_STYLE = {"color": "0.45", "linestyle": "--", "linewidth": 1.6}
@@ -163,11 +165,7 @@ def plot_ee_trajectories(paths: dict[str, np.ndarray], obstacles: list[dict], ou
     ax3.legend(handles=handles + markers, loc="upper left", fontsize=8)
     if title:
         fig.suptitle(title)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=150)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=150)
 
 
 # ---- MuJoCo rendering ----

@@ -15,6 +15,7 @@ from casf.fields import FieldStack  # noqa: E402
 from casf.fields.spec import field_from_spec  # noqa: E402
 from casf.methods import make_handler  # noqa: E402
 from casf.plots.fields2d import draw_obstacles, draw_shaped_field  # noqa: E402
+from casf.plots.files import save_figure
 from casf.policy import StreamingFlowPolicy  # noqa: E402
 
 
@@ -73,11 +74,7 @@ def plot_lasa_shape(run, out: str | Path, resolution: int = 45) -> Path:
     fig.colorbar(image, ax=axes, shrink=0.6, label="correction ‖ṽ − v‖ of the policy field at t = 0")
     fig.suptitle(f"LASA {run.shape.name}: policy field shaped by each method, closed-loop rollouts from "
                  f"{run.paths['none'].shape[1]} starts")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=100)
 
 
 def plot_lasa_grid(runs, out: str | Path, method: str = "casf-barrier", cols: int = 6) -> Path:
@@ -101,8 +98,4 @@ def plot_lasa_grid(runs, out: str | Path, method: str = "casf-barrier", cols: in
     for ax in list(axes.flat)[len(runs):]:
         ax.set_visible(False)
     fig.suptitle(f"LASA: {method} from every start (cyan), unshaped SFP (orange), demonstrations (grey)")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=90)

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario  # noqa: E402
+from casf.plots.files import save_figure
 
 
 def final_frame(scenario: Scenario, state: np.ndarray) -> np.ndarray:
@@ -42,11 +43,7 @@ def plot_pusht_rollouts(episodes: dict[str, list[dict]], scenario: Scenario, out
         ax.set(xticks=[], yticks=[])
     for ax in list(axes.flat)[len(methods):]:
         ax.set_visible(False)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=100)
 
 
 def write_gif(frames: np.ndarray, out: str | Path, upscale: int = 4, fps: int = 10) -> Path:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from casf.fields import Sphere
+from casf.plots.files import save_figure
 from casf.robots import Robot
 from casf.robots.body_points import collision_surface
 from casf.shaping import PullbackCASF, gaussian_influence
@@ -100,9 +101,5 @@ def plot_robot(robot_name: str, out: str | Path, radius: float = 0.05) -> Path:
         ax.text(*anchor.numpy(), f" {label}", fontsize=8)
     ax.set_title(f"whole-body barrier (grey: v, blue: M⁻¹v)\nelbow approach speed {speeds[0]:.3f} → {speeds[1]:.3f} m/s per rad/s")
     _equal_axes(ax, x)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)

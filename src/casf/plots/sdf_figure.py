@@ -13,6 +13,7 @@ import torch  # noqa: E402
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
 
 from casf.fields import DistanceField  # noqa: E402
+from casf.plots.files import save_figure
 
 
 def _evaluate(field: DistanceField, points: np.ndarray) -> np.ndarray:
@@ -86,8 +87,4 @@ def plot_sdf(field: DistanceField, out: str | Path, lo, hi, mesh=None, exact_fie
         if mesh is not None:
             _surface(fig.add_subplot(2, 3, 4, projection="3d"), np.asarray(mesh.vertices), np.asarray(mesh.faces), "ground-truth mesh", "tab:gray")
     fig.suptitle(title or "neural SDF")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=90)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=90)

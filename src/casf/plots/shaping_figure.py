@@ -14,6 +14,7 @@ from torch import Tensor  # noqa: E402
 from casf.fields import Box, FieldStack, Sphere  # noqa: E402
 from casf.methods import METHODS, make_handler  # noqa: E402
 from casf.plots.fields2d import draw_obstacles, draw_shaped_field, rollout  # noqa: E402
+from casf.plots.files import save_figure
 
 EXTENT = (-2.0, 2.0, -2.0, 2.0)
 GOAL = (1.7, 1.7)
@@ -63,8 +64,4 @@ def plot_shaping(out: str | Path, methods=METHODS, resolution: int = 60) -> Path
         ax.set_visible(False)
     fig.colorbar(image, ax=axes, shrink=0.6, label="correction ‖ṽ − v‖ (speed 1)")
     fig.suptitle("Constraint handlers on a straight-to-goal field: streamlines, Euler rollouts, correction mask")
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=110)
