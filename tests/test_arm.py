@@ -17,6 +17,7 @@ from casf.arm.tasks import TASKS
 from casf.bench.arm import episode_seeds, run_arm, save_trajectories
 from casf.cli import main
 from casf.robots import Robot
+from casf.robots.scene import MujocoScene
 
 ROWS = ("robot", "task", "scenario", "method", "episodes", "collision_rate", "max_penetration", "min_clearance", "success_rate",
         "path_length", "deviation", "joint_limit_violations", "step_ms")
@@ -83,7 +84,7 @@ def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(pan
         centre, radius = torch.tensor(obstacles[0]["center"], dtype=torch.float64), obstacles[0]["radius"]
         q = torch.from_numpy(plan)
         ee_gap = ((panda.ee_point(q) - centre).norm(dim=-1) - radius).min()
-        body_gap = ((panda.body_points(q) - centre).norm(dim=-1) - radius).min()
+        body_gap = MujocoScene(panda, obstacles).clearance(plan).min()  # MuJoCo's distance, robot to obstacle
         assert ee_gap >= EE_CLEAR and body_gap < 0  # following the expert, a link runs into it; the hand never comes near
     ee_placed = place_obstacles(panda, "pillar", "ee", seeds[:1])[0]
     plan_ee = panda.ee_point(torch.from_numpy(plans[0]))

@@ -133,6 +133,38 @@ def test_shaping_hook_is_called_on_every_integration_step():
         assert Counting.calls == 3 * 3 * evaluations
 
 
+def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
+    """A handler that grants a tenth of what is left per sub-step: max_substeps calls per integration step, no more."""
+    policy = trained(tiny_config(steps=20))[1].policy
+
+    class Stalling(ConstraintHandler):
+        calls = 0
+
+        def _shape(self, x, v):
+            return v
+
+        def euler_step(self, x, v, dt):
+            Stalling.calls += 1
+            h = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
+            return x + h[..., None] * v, h
+
+    obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)
+    policy.config.integrator, policy.config.steps_per_action = "euler", 1
+    for budget in (1, 3):
+        Stalling.calls = 0
+        policy.max_substeps = budget
+        list(policy.stream(obs, start, Stalling(), horizon=2))
+        assert Stalling.calls == 2 * budget
+
+
+def test_a_float32_network_drives_a_float64_integration():
+    policy = trained(tiny_config(steps=20))[1].policy.float()
+    obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]], dtype=F64), torch.tensor([[0.13, 0.0]], dtype=F64)
+    streamed = policy.predict(obs, start)
+    assert streamed.dtype == F64
+    assert torch.allclose(streamed, policy.double().predict(obs, start), atol=1e-5)
+
+
 def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     policy = trained(tiny_config(steps=30))[1].policy
     path = save_policy(policy, tmp_path / "p.safetensors")

@@ -53,19 +53,28 @@ def test_kinematics_match_mujoco_autograd_and_each_other(robot):
     assert robot.body_points(q.reshape(2, 3, -1)).shape == (2, 3, robot.num_points, 3)
 
 
-def test_body_points_cover_every_moving_link_and_report_their_radii(robot):
+def test_body_spheres_cover_every_moving_link_tightly(robot):
     links = set(robot.point_link.tolist())
     assert robot.num_points == 15 * len(links) and len(links) == robot.dof
-    radii = robot.covering_radius[list(links)]
-    assert (radii > 0.01).all() and (radii < 0.15).all()
-    denser = Robot(robot.model_path, points_per_link=40, home=robot.home)
-    assert (denser.covering_radius[list(links)] < radii).all()  # more points, smaller gaps
+    assert (robot.point_radius > 0.005).all() and (robot.point_radius < 0.15).all()
+    import trimesh
+
+    from casf.robots.body_points import collision_parts, sample_surface_points
+
+    surface = sample_surface_points(robot.mujoco_model(), sorted(links), 15)
+    for link in links:  # how far a sphere reaches beyond its link (r − its centre's depth): < 4 cm, and less than
+        sel = (robot.point_link == link).numpy()  # the covering radius of as many surface points
+        parts = collision_parts(robot.mujoco_model(), link)
+        depth = np.max([trimesh.proximity.signed_distance(p, robot.point_local[sel].numpy()) for p in parts], axis=0)
+        reach = robot.point_radius[sel].numpy() - depth
+        assert reach.max() < min(0.04, surface.covering_radius[link]), robot.body_names[link]
 
 
-def test_body_points_lie_on_the_collision_hulls_where_mujoco_places_them(robot):
-    """Every body point on its link's collision hull as MuJoCo poses the geom (mesh vertices by geom_xpos/xmat).
+def test_body_spheres_lie_inside_and_cover_the_collision_surface_where_mujoco_places_it(robot):
+    """At a random pose, every sphere centre is inside its link's collision geoms as MuJoCo poses them
+    (geom_xpos / xmat), and fresh samples of the posed surface lie in some sphere of their link.
 
-    Caught a geom rotation that was dropped (written into a copy): points up to 6 cm off the Panda's link4.
+    (The first version caught a geom rotation that was dropped: points up to 6 cm off the Panda's link4.)
     """
     import mujoco
     import trimesh
@@ -75,42 +84,55 @@ def test_body_points_lie_on_the_collision_hulls_where_mujoco_places_them(robot):
     q = random_q(robot, 1, 3)
     data.qpos[:] = q[0].numpy()
     mujoco.mj_kinematics(model, data)
-    points = robot.body_points(q)[0].numpy()
-    for link in set(robot.point_link.tolist()):
-        geoms = np.flatnonzero((model.geom_bodyid == link) & ((model.geom_contype > 0) | (model.geom_conaffinity > 0)))
-        if len(geoms) != 1 or model.geom_type[geoms[0]] != mujoco.mjtGeom.mjGEOM_MESH:
-            continue  # (a link of several geoms: its points lie on the union's surface, not on each hull)
-        g, mesh = geoms[0], model.geom_dataid[geoms[0]]
-        vert = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]].astype(np.float64)
-        hull = trimesh.Trimesh(vert @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]).convex_hull
-        off = np.abs(trimesh.proximity.signed_distance(hull, points[robot.point_link.numpy() == link]))
-        assert off.max() < 1e-6, f"link {robot.body_names[link]}: body points up to {off.max():.4f} m off the hull"
+    centres, radii, links = robot.body_points(q)[0].numpy(), robot.point_radius.numpy(), robot.point_link.numpy()
+    for link in set(links.tolist()):
+        hulls = []
+        for g in np.flatnonzero((model.geom_bodyid == link) & ((model.geom_contype > 0) | (model.geom_conaffinity > 0))):
+            if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+                continue
+            mesh = model.geom_dataid[g]
+            vert = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]].astype(np.float64)
+            hulls.append(trimesh.Trimesh(vert @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]).convex_hull)
+        if not hulls:
+            continue
+        sel = links == link
+        depth = np.max([trimesh.proximity.signed_distance(h, centres[sel]) for h in hulls], axis=0)  # > 0 inside
+        assert depth.min() > -1e-6, f"link {robot.body_names[link]}: a sphere centre {-depth.min():.4f} m outside its hulls"
+        samples = np.concatenate([trimesh.sample.sample_surface(h, 3000, seed=7)[0] for h in hulls])
+        outside = (np.linalg.norm(samples[:, None] - centres[sel][None], axis=-1) - radii[sel]).min(1)
+        assert outside.max() < 2e-3, f"link {robot.body_names[link]}: surface {outside.max():.4f} m outside every sphere"
 
 
-def test_point_clearance_above_the_covering_radius_implies_mujoco_clearance(panda):
-    """Random spheres near random poses: whenever every body point clears the inflated sphere, MuJoCo agrees."""
+def test_sphere_clearance_implies_mujoco_clearance_and_is_tight(panda):
+    """Random spheres near random poses: whenever every covering sphere clears the obstacle, MuJoCo agrees;
+    and where MuJoCo has more than 2 cm of clearance, the spheres mostly see it too (they are not inflated far)."""
     g = torch.Generator().manual_seed(5)
-    cleared, checked = 0, 0
+    cleared, checked, mujoco_clear, seen = 0, 0, 0, 0
     for trial in range(40):
         q = random_q(panda, 1, 100 + trial)
         points = panda.body_points(q)[0]
         centre = points[torch.randint(len(points), (1,), generator=g)][0] + 0.12 * torch.randn(3, generator=g, dtype=F64)
         spec = [{"type": "sphere", "center": centre.tolist(), "radius": 0.04}]
-        offset = panda.covering_radius[panda.point_link]
-        point_clear = ((points - centre).norm(dim=-1) - 0.04 - offset).min() > 0
+        point_clear = ((points - centre).norm(dim=-1) - 0.04 - panda.point_radius).min() > 0
+        true_clearance = MujocoScene(panda, spec).clearance(q.numpy())[0]
         if point_clear:
             checked += 1
-            cleared += int(MujocoScene(panda, spec).clearance(q.numpy())[0] > 0)
+            cleared += int(true_clearance > 0)
+        if true_clearance > 0.02:
+            mujoco_clear += 1
+            seen += int(point_clear)
     assert checked >= 10 and cleared == checked
+    assert mujoco_clear >= 10 and seen >= 0.8 * mujoco_clear
 
 
 def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
     q = random_q(robot, 64, 1)
-    near = robot.body_points(robot.home[None])[0, robot.num_points // 2] + torch.tensor([0.0, 0.0, 0.15], dtype=F64)
+    near = robot.body_points(robot.home[None])[0, robot.num_points // 2] + torch.tensor([0.0, 0.0, 0.2], dtype=F64)
     shaper = PullbackCASF(robot, [Sphere(near.tolist(), 0.05)], schedule="barrier")
     v = torch.randn(64, robot.dof, dtype=F64)
     m = shaper.metric(q, v)
     assert torch.allclose(m, m.mT) and (torch.linalg.eigvalsh(m) > 0).all()
+    assert (m - torch.eye(robot.dof, dtype=F64)).abs().amax() > 1e-2  # the obstacle shapes some samples
     u = shaper(q, v)
     assert torch.allclose((m @ u.unsqueeze(-1)).squeeze(-1), v, atol=1e-6 * (1 + m.abs().amax()))
     far = PullbackCASF(robot, [Sphere([25.0, 25.0, 25.0], 0.1)], limits=False)
@@ -249,7 +271,7 @@ def test_bad_input_gives_clear_errors(panda, tmp_path):
         load_obstacles({"obstacles": [{"type": "torus"}]})
     with pytest.raises(ValueError, match="workspace fields must be 3-D"):
         PullbackCASF(panda, [Sphere([0.0, 0.0], 0.1)])
-    assert math.isfinite(float(panda.covering_radius.max()))
+    assert math.isfinite(float(panda.point_radius.max()))
 
 
 def test_full_pullback_also_slows_sliding_along_the_obstacle_and_normal_does_not(panda):

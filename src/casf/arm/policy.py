@@ -34,6 +34,11 @@ def arm_windows(demos: ArmDemos, obs_horizon: int, pred_horizon: int) -> dict[st
 
 
 JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
+# Barrier sub-steps per integration step in a control loop: a stalled sub-step costs a network and a handler
+# call, and what is left of the step is held (safe). On the Panda pillar task (body, seeds 200,000+, 48
+# episodes) a cap of 4 instead of 100 left the directional barrier's successes at 39/48 and cut its mean
+# control step from 37 to 11 ms, the worst from 3.1 s to 0.15 s.
+REALTIME_SUBSTEPS = 4
 FEATURE_SPAN = 0.1  # m: the same for the task's positions
 
 
@@ -65,7 +70,8 @@ def train_arm(demos: ArmDemos, out: str | Path, config: SFPConfig, *, resume: bo
 
 
 def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPolicy:
-    """A trained arm policy (``policy.safetensors`` or its folder), checked to be for ``robot`` and ``task``."""
+    """A trained arm policy (``policy.safetensors`` or its folder), checked to be for ``robot`` and ``task``,
+    with the real-time budget of :data:`REALTIME_SUBSTEPS` barrier sub-steps per integration step."""
     path = Path(path)
     path = path / "policy.safetensors" if path.is_dir() else path
     if not path.is_file():
@@ -74,4 +80,6 @@ def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPol
     if notes.get("kind") != "arm" or notes.get("robot") != robot or notes.get("task") != task:
         raise ValueError(f"{path} is a policy for robot {notes.get('robot')!r}, task {notes.get('task')!r}; "
                          f"wanted robot {robot!r}, task {task!r}")
-    return load_policy(path)
+    policy = load_policy(path)
+    policy.max_substeps = REALTIME_SUBSTEPS
+    return policy

@@ -14,6 +14,7 @@ meets the same obstacle under every method.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -21,6 +22,7 @@ import torch
 
 from casf.arm.demos import expert_plans
 from casf.robots import Robot
+from casf.robots.body_points import SurfacePoints, sample_surface_points
 from casf.robots.scene import load_obstacles
 
 SCENARIOS = ("free", "ee", "body")
@@ -28,12 +30,25 @@ SWEEP_LINKS = {"panda": ("link3", "link4", "link5"), "ur5e": ("upper_arm_link", 
 EE_CLEAR = math.sqrt(math.log(100.0) / 100.0)  # m: w(d) = exp(−κ d²) < 0.01 at the default κ = 100
 START_CLEAR = 0.03  # m between the obstacle and the arm's start
 BODY_RADIUS = 0.05
+SURFACE_POINTS = 15  # per link: the link points that obstacles are placed through
 
 
-def _point_clearance(robot: Robot, q: torch.Tensor, centre: np.ndarray, radius: float) -> np.ndarray:
-    """casf's clearance of the body points (inflated by their links' covering radii) to spheres: centre (..., 1, 3) -> (...,)."""
-    x = robot.body_points(q)
-    d = (x - torch.as_tensor(centre)).norm(dim=-1) - radius - robot.covering_radius[robot.point_link]
+@functools.cache
+def _surface(robot: Robot) -> SurfacePoints:
+    """Points on the robot's link surfaces (farthest-point samples, seed 0) and their covering radii."""
+    return sample_surface_points(robot.mujoco_model(), sorted(set(robot.point_link.tolist())), SURFACE_POINTS)
+
+
+def _surface_points(robot: Robot, q: torch.Tensor) -> tuple[torch.Tensor, np.ndarray]:
+    """World positions (..., P, 3) of the surface points at q (..., Q), and their links (P,)."""
+    s = _surface(robot)
+    return robot.link_points(q, torch.from_numpy(s.local), torch.from_numpy(s.link)), s.link
+
+
+def _start_clearance(robot: Robot, q: torch.Tensor, centre: np.ndarray, radius: float) -> np.ndarray:
+    """The surface points' clearance (less their covering radius) to spheres: centre (..., 1, 3) -> (...,)."""
+    x, link = _surface_points(robot, q)
+    d = (x - torch.as_tensor(centre)).norm(dim=-1) - radius - torch.from_numpy(_surface(robot).covering_radius[link])
     return d.amin(-1).numpy()
 
 
@@ -60,7 +75,8 @@ def _place(robot: Robot, scenario: str, q: torch.Tensor, rng: np.random.Generato
         return [{"type": "sphere", "center": (ee[t] + rng.normal(0, 0.005, 3)).tolist(), "radius": float(radius)}]
     names = SWEEP_LINKS.get(robot.name, robot.body_names[len(robot.body_names) // 2: -2])
     links = [robot.body_names.index(n) for n in names if n in robot.body_names]
-    points = robot.body_points(q)[:, np.isin(robot.point_link.numpy(), links)].reshape(-1, 3).numpy()  # (T·P', 3)
+    x, link = _surface_points(robot, q)
+    points = x[:, np.isin(link, links)].reshape(-1, 3).numpy()  # (T·P', 3)
     ee_t = torch.from_numpy(ee)
     # every candidate centre: a link point (on the link's hull) moved up to 3 cm away from the end-effector
     # path, 0.5 cm noise: the point stays inside the sphere, so the link, following the expert, runs into it
@@ -68,7 +84,7 @@ def _place(robot: Robot, scenario: str, q: torch.Tensor, rng: np.random.Generato
     away = (points - near) / np.linalg.norm(points - near, axis=1, keepdims=True).clip(1e-9)
     centres = points + rng.uniform(0, 0.03, (len(points), 1)) * away + rng.normal(0, 0.005, points.shape)
     ee_gap = torch.cdist(torch.from_numpy(centres), ee_t).amin(-1).numpy() - BODY_RADIUS
-    start_gap = _point_clearance(robot, q[0], centres[:, None], BODY_RADIUS)
+    start_gap = _start_clearance(robot, q[0], centres[:, None], BODY_RADIUS)
     valid = np.flatnonzero((ee_gap >= EE_CLEAR) & (start_gap > START_CLEAR))
     if len(valid) == 0:
         return None

@@ -34,8 +34,10 @@ FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
 # The barrier variants use the arm's redundancy (PullbackCASF's null-space escape), γ chosen on seeds
-# 200,000+ (Panda pillar, body: 0/16 successes at γ = 0, 1/16 at 2, 4/16 at 4, 7/16 at 6, 2/16 at 8, 1/16 at 12),
-# never on the benchmark's seeds; the paper's schedule runs as the paper has it.
+# 200,000+, never on the benchmark's seeds (Panda pillar, body; with covering spheres, 48 episodes, directional:
+# 25/48 successes at γ = 4, 39/48 at 6, 35/48 at 8; barrier 34/48 at 6. With surface points and their covering
+# radius, 16 episodes, barrier: 0/16 at γ = 0, 1/16 at 2, 4/16 at 4, 7/16 at 6, 2/16 at 8, 1/16 at 12);
+# the paper's schedule runs as the paper has it.
 METHOD_PARAMS = {"casf-barrier": {"escape": 6.0}, "casf-directional": {"escape": 6.0}}
 
 
@@ -134,7 +136,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     """The benchmark rows (the unobstructed reference first, then one per method) and every episode."""
     seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
     steps = [episode_steps(robot, task, s) for s in seeds]
-    policy = policy.double().eval()
+    policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
     free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference])
     rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0}]

@@ -1,7 +1,7 @@
-"""`casf plot robot`: the robot's collision surfaces with its body points, and whole-body shaping at one pose.
+"""`casf plot robot`: the robot's collision surfaces with its covering spheres, and whole-body shaping at one pose.
 
-Left: the collision hulls (what MuJoCo collides) at the home pose, the body points coloured by link,
-each link's covering radius in the legend. Right: one obstacle across the elbow's path; points
+Left: the collision hulls (what MuJoCo collides) at the home pose, the covering spheres coloured by
+link, each link's range of radii in the legend. Right: one obstacle across the elbow's path; points
 coloured by their influence w_i = exp(−κ d_i²); arrows: the velocity of the end-effector and of
 the elbow under the unshaped joint velocity v (grey) and the whole-body barrier's M⁻¹ v (blue).
 Matplotlib 3-D, so it renders headless.
@@ -31,10 +31,10 @@ def _draw_robot(ax, robot: Robot, q: torch.Tensor) -> None:
         ax.add_collection3d(Poly3DCollection(triangles, facecolor=(0.75, 0.78, 0.82, 0.25), edgecolor="none"))
 
 
-def _sphere(ax, centre, radius, color) -> None:
-    u, v = np.mgrid[0:2 * np.pi:24j, 0:np.pi:12j]
+def _sphere(ax, centre, radius, color, alpha: float = 0.45, resolution: int = 24) -> None:
+    u, v = np.mgrid[0:2 * np.pi:resolution * 1j, 0:np.pi:resolution // 2 * 1j]
     ax.plot_surface(centre[0] + radius * np.cos(u) * np.sin(v), centre[1] + radius * np.sin(u) * np.sin(v),
-                    centre[2] + radius * np.cos(v), color=color, alpha=0.45, linewidth=0)
+                    centre[2] + radius * np.cos(v), color=color, alpha=alpha, linewidth=0)
 
 
 def _equal_axes(ax, points: np.ndarray) -> None:
@@ -48,14 +48,15 @@ def _equal_axes(ax, points: np.ndarray) -> None:
 
 
 def elbow_obstacle(robot: Robot, radius: float, clearance: float = 0.01) -> tuple[torch.Tensor, int]:
-    """The centre of a sphere of ``radius`` right above the link at the middle of the chain (the elbow), its highest
-    body point ``clearance`` from the inflated sphere; and that link."""
+    """The centre of a sphere of ``radius`` right above the link at the middle of the chain (the elbow), ``clearance``
+    above the elbow's highest covering sphere; and that link."""
     links = sorted(set(robot.point_link.tolist()))
     elbow = links[len(links) // 2]
-    points = robot.body_points(robot.home[None])[0][robot.point_link == elbow]
-    top = points[points[:, 2].argmax()]
-    lift = radius + float(robot.covering_radius[elbow]) + clearance
-    return top + torch.tensor([0.0, 0.0, lift], dtype=points.dtype), elbow
+    sel = robot.point_link == elbow
+    points, radii = robot.body_points(robot.home[None])[0][sel], robot.point_radius[sel]
+    top = int((points[:, 2] + radii).argmax())
+    lift = radius + float(radii[top]) + clearance
+    return points[top] + torch.tensor([0.0, 0.0, lift], dtype=points.dtype), elbow
 
 
 def plot_robot(robot_name: str, out: str | Path, radius: float = 0.05) -> Path:
@@ -72,9 +73,13 @@ def plot_robot(robot_name: str, out: str | Path, radius: float = 0.05) -> Path:
     cmap = plt.get_cmap("tab10")
     for i, b in enumerate(sorted(set(links.tolist()))):
         sel = links == b
-        ax.scatter(*x[sel].T, s=14, color=cmap(i % 10), label=f"{robot.body_names[b]}: r = {100 * float(robot.covering_radius[b]):.1f} cm")
-    ax.legend(loc="upper left", fontsize=7, title="covering radius", title_fontsize=7)
-    ax.set_title(f"{robot.name}: {robot.num_points} body points on the collision hulls")
+        r = robot.point_radius[torch.from_numpy(sel)]
+        for centre, radius_j in zip(x[sel], r.tolist()):
+            _sphere(ax, centre, radius_j, cmap(i % 10), alpha=0.12, resolution=12)
+        ax.scatter(*x[sel].T, s=10, color=cmap(i % 10),
+                   label=f"{robot.body_names[b]}: r = {100 * float(r.min()):.1f}–{100 * float(r.max()):.1f} cm")
+    ax.legend(loc="upper left", fontsize=7, title="covering spheres", title_fontsize=7)
+    ax.set_title(f"{robot.name}: {robot.num_points} spheres covering the collision hulls")
     _equal_axes(ax, x)
 
     centre, elbow = elbow_obstacle(robot, radius)
@@ -82,7 +87,7 @@ def plot_robot(robot_name: str, out: str | Path, radius: float = 0.05) -> Path:
     ax = fig.add_subplot(1, 2, 2, projection="3d")
     _draw_robot(ax, robot, q)
     _sphere(ax, centre.numpy(), radius, (0.85, 0.3, 0.25))
-    d = (torch.linalg.vector_norm(torch.from_numpy(x) - centre, dim=-1) - radius - robot.covering_radius[robot.point_link])
+    d = (torch.linalg.vector_norm(torch.from_numpy(x) - centre, dim=-1) - radius - robot.point_radius)
     w = gaussian_influence(d, shaper.kappa[0]).numpy()
     points = ax.scatter(*x.T, c=w, cmap="viridis", vmin=0, vmax=1, s=16)
     fig.colorbar(points, ax=ax, shrink=0.6, label="influence w_i")

@@ -21,7 +21,7 @@ from torch import Tensor, nn
 
 from casf.checks import check_finite
 from casf.handler import ConstraintHandler, NoShaping
-from casf.integrators import handler_euler, stepper
+from casf.integrators import MAX_SUBSTEPS, handler_euler, stepper
 from casf.policy.config import SFPConfig
 from casf.policy.flows import stabilising_flow_sample
 from casf.policy.network import StateEncoder, VelocityNet
@@ -59,6 +59,7 @@ class StreamingFlowPolicy(nn.Module):
             self.net = VelocityNet(c.action_dim, c.hidden, c.depth, c.time_embed, c.time_scale, encoder)
         self._history: list[Tensor] = []
         self._plan: Iterator[Tensor] | None = None
+        self.max_substeps = MAX_SUBSTEPS  # per Euler step of the barrier (a run-time budget: lower it for a real-time loop)
 
     # ---- training ----
     @torch.no_grad()
@@ -102,10 +103,16 @@ class StreamingFlowPolicy(nn.Module):
 
     # ---- inference ----
     def velocity(self, a: Tensor, t: Tensor | float, obs_n: Tensor) -> Tensor:
-        """v_θ in physical units per unit flow time: scale ⊙ v_θ(normalise(a), t | h); a (B, D), t scalar or (B,) -> (B, D)."""
-        t_batch = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:1])
-        v_n = self.net(self.action_normalizer.normalize(a), t_batch, obs_n)
-        return self.action_normalizer.scale(a) * v_n
+        """v_θ in physical units per unit flow time: scale ⊙ v_θ(normalise(a), t | h); a (B, D), t scalar or (B,) -> (B, D).
+
+        Computed in the network's dtype and returned in a's: a float32 network can drive a float64
+        integration (the shaping's guarantee wants float64; the network does not).
+        """
+        net_dtype = self.action_normalizer.lo.dtype
+        a_net = a.to(net_dtype)
+        t_batch = torch.as_tensor(t, dtype=net_dtype, device=a.device).expand(a.shape[:1])
+        v_n = self.net(self.action_normalizer.normalize(a_net), t_batch, obs_n.to(net_dtype))
+        return (self.action_normalizer.scale(a_net) * v_n).to(a.dtype)
 
     def stream(
         self,
@@ -150,7 +157,7 @@ class StreamingFlowPolicy(nn.Module):
         for _ in range(horizon):
             for _ in range(c.steps_per_action):
                 if c.integrator == "euler":  # the handler picks each sample's safe sub-steps
-                    a = handler_euler(nominal, shaper, a, t, dt)
+                    a = handler_euler(nominal, shaper, a, t, dt, self.max_substeps)
                 else:
                     a = step(field, a, t, dt)
                 t += dt

@@ -1,7 +1,7 @@
 """Workspace obstacles and joint limits as constraint rows in configuration space.
 
 Every body point x_i(q) and workspace constraint k give a distance d_ik = d_k(x_i) − r_i
-(r_i the covering radius of the point's link, so that point clearance implies surface
+(r_i the radius of the covering sphere centred at x_i, so that sphere clearance implies surface
 clearance) with configuration-space gradient
 
     g_ik = J_iᵀ n_ik,    ḋ_ik = g_ikᵀ q̇,    a row with normal m_ik = g_ik / ‖g_ik‖ and rate ‖g_ik‖.
@@ -39,7 +39,7 @@ class RobotConstraints(nn.Module):
         robot: the kinematic model.
         fields: workspace distance fields (3-D, world metres); None or [] for joint limits only.
         points: ``"body"`` (every link's points) or ``"ee"`` (the end-effector point alone).
-        inflate: subtract each link's covering radius from its points' distances (default True).
+        inflate: subtract each sphere's radius from its centre's distances (default True).
         nearest: how many (point, constraint) pairs per sample become rows.
         limits: include the joint limits.
         identity: None (default) for the normal term alone; a tangent stiffness τ for the paper's full
@@ -62,7 +62,7 @@ class RobotConstraints(nn.Module):
             raise ValueError(f"workspace fields must be 3-D (world metres), got dimension {self.workspace.dim}")
         if points == "body":
             local, link, moves, lever = robot.point_local, robot.point_link, robot.point_moves, robot.point_lever
-            offset = robot.covering_radius[link] if inflate else torch.zeros_like(lever)
+            offset = robot.point_radius if inflate else torch.zeros_like(lever)
         else:
             local, link, moves, lever = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([robot.ee_index]), robot.ee_moves[None], robot.ee_lever
             offset = torch.zeros(1, dtype=torch.float64)

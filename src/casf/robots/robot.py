@@ -1,8 +1,9 @@
-"""A robot arm in configuration space: joint limits, points on every link, their positions and Jacobians.
+"""A robot arm in configuration space: joint limits, spheres that cover every link, their positions and Jacobians.
 
     robot = Robot.load("panda")            # "panda", "ur5e", or an MJCF / URDF file
-    x = robot.body_points(q)               # (..., Q) -> (..., P, 3), world metres
+    x = robot.body_points(q)               # (..., Q) -> (..., P, 3), world metres: the spheres' centres
     J = robot.body_jacobians(q)            # (..., Q) -> (..., P, 3, Q)
+    r = robot.point_radius                 # (P,): the link surface lies within the spheres
 
 Kinematics run in torch (batched, any float dtype and device) or, for at most
 ``SMALL_BATCH`` configurations on the CPU, through MuJoCo's ``mj_kinematics`` (C),
@@ -20,11 +21,12 @@ from torch import Tensor, nn
 
 from casf.checks import check_points
 from casf.fields import JointLimits
-from casf.robots.body_points import sample_body_points
+from casf.robots.body_points import cover_with_spheres
 from casf.robots.kinematics import TreeKinematics, mujoco_frames, points_and_jacobians
 from casf.robots.model import HINGE, HOME, kinematic_tree, load_mujoco, model_path
 
 SMALL_BATCH = 4
+_SPHERES: dict = {}  # the sphere covers computed in this process, by (model file, bodies, N, seed)
 UNLIMITED = 1e6  # rad (or m): the "limit" of a joint the model leaves unlimited
 
 
@@ -33,10 +35,10 @@ class Robot(nn.Module):
 
     Args:
         path: the model file (MJCF or URDF), loaded with MuJoCo.
-        points_per_link: N, points per moving link with collision geoms (the paper's 15).
+        points_per_link: N, covering spheres per moving link with collision geoms (the paper's 15 points).
         ee_body: the end-effector body (default "right_hand" if the model has one, else its last body).
         home: the default configuration (default: the built-in robot's home, else mid-range).
-        seed: the seed of the point sampling.
+        seed: the seed of the sphere cover's sampling.
     """
 
     def __init__(self, path: str | Path, points_per_link: int = 15, ee_body: str | None = None, home=None,
@@ -57,12 +59,14 @@ class Robot(nn.Module):
         if self.home.shape != (self.dof,):
             raise ValueError(f"home must have {self.dof} entries (one per joint), got shape {tuple(self.home.shape)}")
         moved = [b for b in range(1, len(tree.names)) if tree.ancestors[b].any()]
-        points = sample_body_points(self._mj_model, moved, points_per_link, seed)
+        points = _cached_spheres(self._mj_model, self.model_path, tuple(moved), points_per_link, seed)
         self.points_per_link = points_per_link
-        self.register_buffer("point_local", torch.as_tensor(points.local))  # (P, 3) in link frames
-        self.register_buffer("point_link", torch.as_tensor(points.link))  # (P,) body index
-        self.register_buffer("covering_radius", torch.as_tensor(points.covering_radius))  # (NB,) per body
-        self.register_buffer("point_moves", torch.as_tensor(tree.ancestors[points.link]))  # (P, Q)
+        self.seed = seed
+        self.register_buffer("point_local", torch.tensor(points.local))  # (P, 3) sphere centres in link frames
+        self.register_buffer("point_link", torch.tensor(points.link))  # (P,) body index
+        self.register_buffer("point_radius", torch.tensor(points.radius))  # (P,) sphere radii, m
+        self.register_buffer("ancestors", torch.as_tensor(tree.ancestors))  # (NB, Q): the joints that move each body
+        self.register_buffer("point_moves", self.ancestors[self.point_link])  # (P, Q)
         self.register_buffer("hinge", torch.as_tensor((tree.joint_kind == HINGE).astype(np.float64)))  # (Q,)
         self.all_hinge = bool((tree.joint_kind == HINGE).all())
         ee = ee_body or ("right_hand" if "right_hand" in tree.names else tree.names[-1])
@@ -94,8 +98,15 @@ class Robot(nn.Module):
     # ---- kinematics ----
     def points_and_jacobians(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """One kinematics pass: body points (..., P, 3) and their Jacobians (..., P, 3, Q)."""
+        return self._points_and_jacobians(q, self.point_local, self.point_link, self.point_moves)
+
+    def link_points(self, q: Tensor, local: Tensor, link: Tensor) -> Tensor:
+        """Any points fixed in links: local (L, 3) in the frames of bodies ``link`` (L,), (..., Q) -> (..., L, 3)."""
+        return self._points_and_jacobians(q, local, link, self.ancestors[link])[0]
+
+    def _points_and_jacobians(self, q: Tensor, local: Tensor, link: Tensor, moves: Tensor) -> tuple[Tensor, Tensor]:
         frames, batch = self._frames(q)
-        x, jac = points_and_jacobians(*frames, self.point_local.to(q), self.point_link, self.point_moves.to(q), self._hinge(q))
+        x, jac = points_and_jacobians(*frames, local.to(q), link, moves.to(q), self._hinge(q))
         return x.reshape(*batch, *x.shape[1:]), jac.reshape(*batch, *jac.shape[1:])
 
     def body_points(self, q: Tensor) -> Tensor:
@@ -162,3 +173,11 @@ class Robot(nn.Module):
             chain = anchors[mask]
             levers[p] = np.linalg.norm(np.diff(chain, axis=0), axis=-1).sum() + np.linalg.norm(x[p] - chain[-1])
         return levers
+
+
+def _cached_spheres(model, path: Path, moved: tuple[int, ...], per_link: int, seed: int):
+    """cover_with_spheres, once per process for each (model file, bodies, N, seed): it takes ~0.3 s a link."""
+    key = (str(Path(path).resolve()), moved, per_link, seed)
+    if key not in _SPHERES:
+        _SPHERES[key] = cover_with_spheres(model, list(moved), per_link, seed)
+    return _SPHERES[key]
