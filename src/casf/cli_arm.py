@@ -98,6 +98,7 @@ def cmd_run(args) -> None:
     from casf.arm.policy import load_arm_policy
     from casf.arm.sim import ArmSim
     from casf.arm.tasks import TaskProgress, sample_task
+    from casf.bench.arm import method_params
     from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
     from casf.methods import make_handler
     from casf.robots.scene import load_obstacles, scene_fields
@@ -113,7 +114,8 @@ def cmd_run(args) -> None:
     progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     features = scene.get("features")
     observe_features = (lambda: list(features)) if features is not None else progress.features
-    handler = None if args.method == "none" else make_handler(args.method, scene_fields(obstacles), robot=robot, margin=args.margin)
+    handler = None if args.method == "none" else make_handler(args.method, scene_fields(obstacles), robot=robot, margin=args.margin,
+                                                                 **method_params(task, args.method))
     dt = 0.05  # the policies' control period
     if args.sim:
         sim = ArmSim(robot, obstacles, visuals=progress.instance.geoms, dt=dt)

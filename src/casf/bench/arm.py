@@ -33,12 +33,25 @@ from casf.robots.scene import scene_fields
 FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
-# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape), γ chosen on seeds
-# 200,000+, never on the benchmark's seeds (Panda pillar, body; with covering spheres, 48 episodes, directional:
-# 25/48 successes at γ = 4, 39/48 at 6, 35/48 at 8; barrier 34/48 at 6. With surface points and their covering
-# radius, 16 episodes, barrier: 0/16 at γ = 0, 1/16 at 2, 4/16 at 4, 7/16 at 6, 2/16 at 8, 1/16 at 12);
-# the paper's schedule runs as the paper has it.
-METHOD_PARAMS = {"casf-barrier": {"escape": 6.0}, "casf-directional": {"escape": 6.0}}
+# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape γ = 6) and, except on the
+# pillar task, brake later than PullbackCASF's default (α0 = 0.01 m instead of 0.05): chosen per task on
+# seeds 200,000+, never on the benchmark's seeds. Panda, body, covering spheres; successes over 24 episodes
+# (barrier / directional):
+#   γ = 6, α0 = 0.05: pillar 34 / 39 of 48, hammer 5 / 5, saw 4 / 3, shelf 3 / 3
+#   γ = 6, α0 = 0.01: pillar 17 / 17, hammer 17 / 8, saw 8 / 13, shelf 5 / 7
+#   γ = 3, α0 = 0.01: pillar 7 / 8, saw 5 / 7;  γ = 0, α0 = 0.01: pillar 3 / 4, saw 3 / 5
+#   α0 = 0.005, γ = 6: pillar 12 / 13, hammer 19 / –, saw – / 13
+# (surface points with their covering radius, barrier, pillar, 16 episodes: 0 at γ = 0, 7 at 6, 1 at 12.)
+# The UR5e runs the Panda's choice per task (not tuned). The paper's schedule runs as the paper has it.
+BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
+ESCAPE = 6.0
+
+
+def method_params(task: str, method: str) -> dict:
+    """The parameters ``method`` runs with on ``task`` (beyond make_handler's defaults), as chosen above."""
+    if method not in ("casf-barrier", "casf-directional"):
+        return {}
+    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task]}
 
 
 @dataclass
@@ -91,7 +104,7 @@ def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str
     out = []
     for seed, placed, n in tqdm(list(zip(seeds, obstacles, steps)), desc=method, disable=not progress, leave=False):
         handler = None if method == "none" else make_handler(method, scene_fields(placed), robot=robot, margin=margin,
-                                                              **METHOD_PARAMS.get(method, {}))
+                                                              **method_params(task, method))
         instance = sample_task(task, origin, seed)
         out.append(run_episode(robot, instance, placed, policy_controller(policy, handler), n, q0=start_configuration(robot, seed)))
     return out
@@ -148,7 +161,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
         row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode),
                "margin": margin if method != "none" else 0.0,
-               "params": METHOD_PARAMS.get(method, {}), "seconds": time.perf_counter() - began}
+               "params": method_params(task, method), "seconds": time.perf_counter() - began}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "

@@ -164,13 +164,20 @@ def _depth(x: np.ndarray, planes) -> np.ndarray:
 
 
 def _interior_candidates(bounds: np.ndarray, planes, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """COVER_CANDIDATES uniform points inside the parts (rejection in the bounding box) and their depths."""
+    """COVER_CANDIDATES uniform points inside the parts (rejection in the bounding box) and their depths.
+
+    A link whose geoms fill less than 1/2,000 of their bounding box (50 rounds) keeps what was found.
+    """
     found, count = [], 0
-    while count < COVER_CANDIDATES:
+    for _ in range(50):
         x = rng.uniform(bounds[0], bounds[1], (4 * COVER_CANDIDATES, 3))
         x = x[_depth(x, planes) > 0]
         found.append(x)
         count += len(x)
+        if count >= COVER_CANDIDATES:
+            break
+    if count == 0:
+        raise ValueError("a link's collision geoms have no interior (flat or degenerate): no covering spheres")
     x = np.concatenate(found)[:COVER_CANDIDATES]
     return x, _depth(x, planes)
 
