@@ -19,7 +19,7 @@ normal speed is at most |v·m| d / (d + w α0 ‖g‖²), so d decays at most ex
 curvature (|d²x_i/ds²| <= 2 L_i ‖q̇‖₁², L_i the point's lever) and every pair, near or
 far, so every convex obstacle keeps every body point out for any number of active
 points and limits. That the *link surfaces* stay out, between points, rests on the
-covering radius (a point-wise inflation) and is measured against MuJoCo's distances.
+covering spheres (each point's distance less its sphere's radius) and is measured against MuJoCo's distances.
 
 Redundancy (``escape`` = γ > 0, an extension beyond the paper). M⁻¹ only brakes: a link the
 policy drives straight into an obstacle stops, and the task stalls (as under a CBF-QP). An arm
@@ -34,8 +34,8 @@ approaches, so the step bound, the end-of-step checks and the guarantee above ho
 nominal v (tested against MuJoCo). What the push achieves is measured, not designed: M⁻¹ brakes
 its part along the blocked rows, and the rest, no longer in the null space, moves the other joints
 (at a stalled Panda elbow mostly the wrist, and with it the hand), which unsticks the stall: on
-the Panda pillar task with an obstacle across the elbow (seeds 200,000+), task successes 0/16
-without it, 7/16 (barrier) and 12/16 (directional) with γ = 6, no collisions by MuJoCo.
+the Panda pillar task with an obstacle across the elbow (seeds 200,000+, covering spheres, α0 = 0.01),
+task successes 3/24 without it, 17/24 (barrier and directional) with γ = 6, no collisions by MuJoCo.
 (Added after M⁻¹ instead, the push ran into other rows unbraked and the Euler steps collapsed:
 147 sub-steps per control step.)
 """
@@ -69,7 +69,7 @@ class PullbackCASF(CASF):
         limit_kappa, limit_alpha, limit_beta: the same for the joint limits (1/rad², rad).
         limits: fuse the robot's joint limits (default True).
         points: ``"body"`` (whole body) or ``"ee"`` (the end-effector point only, the task-space filter).
-        inflate: inflate obstacles by each link's covering radius (default True).
+        inflate: inflate obstacles by each body point's covering-sphere radius (default True).
         nearest: (point, obstacle) pairs per sample that enter the metric (the nearest ones; the
             others only bound the step).
         pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
