@@ -61,7 +61,6 @@ class Robot(nn.Module):
         moved = [b for b in range(1, len(tree.names)) if tree.ancestors[b].any()]
         points = _cached_spheres(self._mj_model, self.model_path, tuple(moved), points_per_link, seed)
         self.points_per_link = points_per_link
-        self.seed = seed
         self.register_buffer("point_local", torch.tensor(points.local))  # (P, 3) sphere centres in link frames
         self.register_buffer("point_link", torch.tensor(points.link))  # (P,) body index
         self.register_buffer("point_radius", torch.tensor(points.radius))  # (P,) sphere radii, m
