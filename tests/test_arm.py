@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from casf.arm.demos import expert_plans, generate_demos, load_demos, save_demos
-from casf.arm.policy import arm_config, load_arm_policy, train_arm
+from casf.arm.policy import REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS, arm_config, load_arm_policy, train_arm
 from casf.arm.scenarios import EE_CLEAR, place_obstacles
 from casf.arm.sim import ArmSim
 from casf.arm.tasks import TASKS
@@ -93,6 +93,7 @@ def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(pan
 
 def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(panda, tiny_policy, tmp_path):
     policy = load_arm_policy(tiny_policy[0], "panda", "hammer")
+    assert (policy.config.steps_per_action, policy.max_substeps) == (REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS) == (1, 4)
     rows, runs = run_arm(panda, "hammer", "body", policy, episodes=1, methods=["none", "casf-barrier", "cbf"], progress=False,
                          log=lambda line: None)
     assert [r["method"] for r in rows] == ["none", "none", "casf-barrier", "cbf"] and rows[0]["scenario"] == "free (reference)"

@@ -7,6 +7,7 @@ replanning — the PushT layout, with joints for pixels.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -17,11 +18,25 @@ from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_polic
 from casf.policy.io import read_notes
 
 
+JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
+# One Euler step per streamed action, as the SFP reference's real-robot branch streams: every step is a
+# network and a handler call. On the Panda pillar task (body, seeds 200,000+, 24 episodes) one step instead
+# of two per action gave barrier / directional successes 19 / 21 instead of 17 / 20 and a mean control
+# step of 4.4 / 4.6 instead of 7.9 / 9.5 ms (unshaped 1.2 against 1.5 ms).
+REALTIME_STEPS_PER_ACTION = 1
+# Barrier sub-steps per integration step in a control loop: a stalled sub-step costs a network and a handler
+# call, and what is left of the step is held (safe). On the Panda pillar task (body, seeds 200,000+, 48
+# episodes) a cap of 4 instead of 100 left the directional barrier's successes at 39/48 and cut its mean
+# control step from 37 to 11 ms, the worst from 3.1 s to 0.15 s.
+REALTIME_SUBSTEPS = 4
+FEATURE_SPAN = 0.1  # m: the same for the task's positions
+
+
 def arm_config(demos: ArmDemos, **overrides) -> SFPConfig:
     """The SFP for an arm task (overrides: any :class:`SFPConfig` field)."""
     obs_dim = demos.observations[0].shape[1]
     base = dict(obs_dim=obs_dim, action_dim=demos.dof, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=3,
-                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0, steps_per_action=2)
+                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0, steps_per_action=REALTIME_STEPS_PER_ACTION)
     return SFPConfig(**{**base, **overrides})
 
 
@@ -31,15 +46,6 @@ def arm_windows(demos: ArmDemos, obs_horizon: int, pred_horizon: int) -> dict[st
     windows = make_windows(obs, [torch.from_numpy(t).float() for t in demos.targets], obs_horizon, pred_horizon,
                            current=[o[:, : demos.dof] for o in obs])
     return windows
-
-
-JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
-# Barrier sub-steps per integration step in a control loop: a stalled sub-step costs a network and a handler
-# call, and what is left of the step is held (safe). On the Panda pillar task (body, seeds 200,000+, 48
-# episodes) a cap of 4 instead of 100 left the directional barrier's successes at 39/48 and cut its mean
-# control step from 37 to 11 ms, the worst from 3.1 s to 0.15 s.
-REALTIME_SUBSTEPS = 4
-FEATURE_SPAN = 0.1  # m: the same for the task's positions
 
 
 def widened_range(data: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
@@ -71,7 +77,8 @@ def train_arm(demos: ArmDemos, out: str | Path, config: SFPConfig, *, resume: bo
 
 def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPolicy:
     """A trained arm policy (``policy.safetensors`` or its folder), checked to be for ``robot`` and ``task``,
-    with the real-time budget of :data:`REALTIME_SUBSTEPS` barrier sub-steps per integration step."""
+    integrated in real time: :data:`REALTIME_STEPS_PER_ACTION` Euler step per action and at most
+    :data:`REALTIME_SUBSTEPS` barrier sub-steps per Euler step (whatever the checkpoint's config says)."""
     path = Path(path)
     path = path / "policy.safetensors" if path.is_dir() else path
     if not path.is_file():
@@ -81,5 +88,6 @@ def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPol
         raise ValueError(f"{path} is a policy for robot {notes.get('robot')!r}, task {notes.get('task')!r}; "
                          f"wanted robot {robot!r}, task {task!r}")
     policy = load_policy(path)
+    policy.config = dataclasses.replace(policy.config, steps_per_action=REALTIME_STEPS_PER_ACTION, integrator="euler")
     policy.max_substeps = REALTIME_SUBSTEPS
     return policy

@@ -206,10 +206,13 @@ class CASF(ConstraintHandler):
         sample gets h = 0.
         """
         floor = rows.checked - STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
-        proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
+        proven = None  # computed at the first failed check (most steps pass at once)
         for _ in range(MAX_HALVINGS + 1):
             d_next = self.constraints.checked_t(xt + h * ut) - self.margin
-            bad = (d_next < floor).any(0) & (h > proven)  # (B,)
+            failed = (d_next < floor).any(0)  # (B,)
+            if proven is None and bool(failed.any()):
+                proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
+            bad = failed if proven is None else failed & (h > proven)
             if not bool(bad.any()):
                 return h
             h = torch.where(bad, torch.maximum(0.5 * h, torch.minimum(proven, h)), h)
