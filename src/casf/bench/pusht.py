@@ -65,11 +65,12 @@ def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
 
     ``obs="state"``: (agent xy, block xy, θ); ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of
     :mod:`casf.policy.vision` in the encoder slot, random 84 × 84 crops. (``displaced_obs`` is off: on
-    LASA it made tracking and recovery worse.)
+    LASA it made tracking and recovery worse.) 60,000 state steps (43 min on one thread) rather than
+    20,000: mean max reward 0.829 against 0.817 on 500 validation episodes (seeds 1000–1499, no obstacle).
     """
     if obs not in OBSERVATIONS:
         raise ValueError(f"obs must be one of {OBSERVATIONS}, got {obs!r}")
-    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=20_000,
+    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=60_000,
                 batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
     if obs == "image":
         base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=10_000)
