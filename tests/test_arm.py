@@ -99,6 +99,7 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
     assert [r["method"] for r in rows] == ["none", "none", "casf-barrier", "cbf"] and rows[0]["scenario"] == "free (reference)"
     for row in rows:
         assert set(ROWS) <= set(row) and all(np.isfinite(row[k]) for k in ROWS[4:] if k != "deviation")
+        assert row["step_ms_max"] >= row["step_ms"] > 0  # the worst control step beside the mean
     assert rows[1]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
     save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
     data = np.load(tmp_path / "t.npz")

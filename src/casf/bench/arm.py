@@ -125,6 +125,7 @@ def episode_metrics(result: EpisodeResult, reference: EpisodeResult, obstacles: 
         "joint_limit_violations": int(((result.q < lower) | (result.q > upper)).any(axis=1).sum()),
         "jerk": float(np.mean(np.linalg.norm(jerk, axis=1))) if len(jerk) else 0.0,
         "step_ms": float(1000 * result.step_seconds.mean()) if len(result.step_seconds) else 0.0,
+        "step_ms_max": float(1000 * result.step_seconds.max()) if len(result.step_seconds) else 0.0,
         "ee_min_distance": float(clearance(result.ee).min()),
     }
 
@@ -140,7 +141,7 @@ def summarise(rows: list[dict]) -> dict:
             "min_clearance": float(min(r["min_clearance"] for r in rows)), "success_rate": mean("success"),
             "path_length": mean("path_length"), "deviation": mean("deviation"), "joint_rms": mean("joint_rms"),
             "joint_limit_violations": int(sum(r["joint_limit_violations"] for r in rows)), "jerk": mean("jerk"),
-            "step_ms": mean("step_ms"), "ee_min_distance": float(min(r["ee_min_distance"] for r in rows))}
+            "step_ms": mean("step_ms"), "step_ms_max": float(max(r["step_ms_max"] for r in rows)), "ee_min_distance": float(min(r["ee_min_distance"] for r in rows))}
 
 
 def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,
@@ -165,7 +166,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
-            f"step {row['step_ms']:.1f} ms ({row['seconds']:.0f} s)")
+            f"step {row['step_ms']:.1f} ms (worst {row['step_ms_max']:.0f} ms; {row['seconds']:.0f} s)")
     return rows, ArmEpisodes(seeds, obstacles, results, reference)
 
 
