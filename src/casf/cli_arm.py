@@ -95,13 +95,12 @@ def cmd_bench_arm(args) -> None:
 
 def cmd_run(args) -> None:
     from casf.arm.demos import start_configuration, task_origin
+    from casf.arm.handlers import arm_handler
     from casf.arm.policy import load_arm_policy
     from casf.arm.sim import ArmSim
     from casf.arm.tasks import TaskProgress, sample_task
-    from casf.bench.arm import method_params
     from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
-    from casf.methods import make_handler
-    from casf.robots.scene import load_obstacles, scene_fields
+    from casf.robots.scene import load_obstacles
 
     robot, task = _robot(args.robot), _task(args.task)
     if bool(args.host) == bool(args.sim):
@@ -114,8 +113,7 @@ def cmd_run(args) -> None:
     progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     features = scene.get("features")
     observe_features = (lambda: list(features)) if features is not None else progress.features
-    handler = None if args.method == "none" else make_handler(args.method, scene_fields(obstacles), robot=robot, margin=args.margin,
-                                                                 **method_params(task, args.method))
+    handler = arm_handler(args.method, obstacles, robot, task, args.margin)
     dt = 0.05  # the policies' control period
     if args.sim:
         sim = ArmSim(robot, obstacles, visuals=progress.instance.geoms, dt=dt)

@@ -17,7 +17,6 @@ from casf.data import make_windows
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
 from casf.policy.io import read_notes
 
-
 JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
 # One Euler step per streamed action, as the SFP reference's real-robot branch streams: every step is a
 # network and a handler call. On the Panda pillar task (body, seeds 200,000+, 24 episodes) one step instead
@@ -36,7 +35,8 @@ def arm_config(demos: ArmDemos, **overrides) -> SFPConfig:
     """The SFP for an arm task (overrides: any :class:`SFPConfig` field)."""
     obs_dim = demos.observations[0].shape[1]
     base = dict(obs_dim=obs_dim, action_dim=demos.dof, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=3,
-                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0, steps_per_action=REALTIME_STEPS_PER_ACTION)
+                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0,
+                steps_per_action=REALTIME_STEPS_PER_ACTION)
     return SFPConfig(**{**base, **overrides})
 
 

@@ -21,11 +21,12 @@ from tqdm.auto import tqdm
 
 from casf.arm.demos import DT, start_configuration, task_origin
 from casf.arm.episode import EpisodeResult, run_episode
+from casf.arm.handlers import arm_handler, method_params
 from casf.arm.scenarios import place_obstacles
 from casf.arm.tasks import expert_path, sample_task
 from casf.bench.lasa import clearance_function
 from casf.eval.metrics import masked_frechet
-from casf.methods import ROBOT_METHODS, make_handler
+from casf.methods import ROBOT_METHODS
 from casf.policy import StreamingFlowPolicy
 from casf.robots import Robot
 from casf.robots.scene import scene_fields
@@ -33,27 +34,6 @@ from casf.robots.scene import scene_fields
 FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
-# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape γ = 6) and, except on the
-# pillar task, brake later than PullbackCASF's default (α0 = 0.01 m instead of 0.05): chosen per task on
-# seeds 200,000+, never on the benchmark's seeds. Panda, body, covering spheres; successes over 24 episodes
-# (barrier / directional):
-#   γ = 6, α0 = 0.05: pillar 34 / 39 of 48, hammer 5 / 5, saw 4 / 3, shelf 3 / 3
-#   γ = 6, α0 = 0.01: pillar 17 / 17, hammer 17 / 8, saw 8 / 13, shelf 5 / 7
-#   γ = 3, α0 = 0.01: pillar 7 / 8, saw 5 / 7;  γ = 0, α0 = 0.01: pillar 3 / 4, saw 3 / 5
-#   α0 = 0.005, γ = 6: pillar 12 / 13, hammer 19 / –, saw – / 13
-# (surface points with their covering radius, barrier, pillar, 16 episodes: 0 at γ = 0, 7 at 6, 1 at 12.)
-# The UR5e runs the Panda's choice per task (not tuned). The paper's schedule runs as the paper has it.
-BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
-ESCAPE = 6.0
-
-
-def method_params(task: str, method: str) -> dict:
-    """The parameters ``method`` runs with on ``task`` (beyond make_handler's defaults), as chosen above."""
-    if method not in ("casf-barrier", "casf-directional"):
-        return {}
-    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task]}
-
-
 @dataclass
 class ArmEpisodes:
     """Per method the episodes' results; the seeds, obstacles and the unobstructed reference rollouts."""
@@ -103,8 +83,7 @@ def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str
     origin = task_origin(robot)
     out = []
     for seed, placed, n in tqdm(list(zip(seeds, obstacles, steps)), desc=method, disable=not progress, leave=False):
-        handler = None if method == "none" else make_handler(method, scene_fields(placed), robot=robot, margin=margin,
-                                                              **method_params(task, method))
+        handler = arm_handler(method, placed, robot, task, margin)
         instance = sample_task(task, origin, seed)
         out.append(run_episode(robot, instance, placed, policy_controller(policy, handler), n, q0=start_configuration(robot, seed)))
     return out
@@ -141,7 +120,8 @@ def summarise(rows: list[dict]) -> dict:
             "min_clearance": float(min(r["min_clearance"] for r in rows)), "success_rate": mean("success"),
             "path_length": mean("path_length"), "deviation": mean("deviation"), "joint_rms": mean("joint_rms"),
             "joint_limit_violations": int(sum(r["joint_limit_violations"] for r in rows)), "jerk": mean("jerk"),
-            "step_ms": mean("step_ms"), "step_ms_max": float(max(r["step_ms_max"] for r in rows)), "ee_min_distance": float(min(r["ee_min_distance"] for r in rows))}
+            "step_ms": mean("step_ms"), "step_ms_max": float(max(r["step_ms_max"] for r in rows)),
+            "ee_min_distance": float(min(r["ee_min_distance"] for r in rows))}
 
 
 def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,

@@ -1,0 +1,35 @@
+"""The shapers the arm tasks run with (``casf bench arm`` and ``casf run``): per-task parameters of the barrier variants."""
+
+from __future__ import annotations
+
+from casf.handler import ConstraintHandler
+from casf.methods import make_handler
+from casf.robots.robot import Robot
+from casf.robots.scene import scene_fields
+
+# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape γ = 6) and, except on the
+# pillar task, brake later than PullbackCASF's default (α0 = 0.01 m instead of 0.05): chosen per task on
+# seeds 200,000+, never on the benchmark's seeds. Panda, body, covering spheres; successes over 24 episodes
+# (barrier / directional):
+#   γ = 6, α0 = 0.05: pillar 34 / 39 of 48, hammer 5 / 5, saw 4 / 3, shelf 3 / 3
+#   γ = 6, α0 = 0.01: pillar 17 / 17, hammer 17 / 8, saw 8 / 13, shelf 5 / 7
+#   γ = 3, α0 = 0.01: pillar 7 / 8, saw 5 / 7;  γ = 0, α0 = 0.01: pillar 3 / 4, saw 3 / 5
+#   α0 = 0.005, γ = 6: pillar 12 / 13, hammer 19 / –, saw – / 13
+# (surface points with their covering radius, barrier, pillar, 16 episodes: 0 at γ = 0, 7 at 6, 1 at 12.)
+# The UR5e runs the Panda's choice per task (not tuned). The paper's schedule runs as the paper has it.
+BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
+ESCAPE = 6.0
+
+
+def method_params(task: str, method: str) -> dict:
+    """The parameters ``method`` runs with on ``task`` (beyond make_handler's defaults), as chosen above."""
+    if method not in ("casf-barrier", "casf-directional"):
+        return {}
+    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task]}
+
+
+def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float) -> ConstraintHandler | None:
+    """The handler ``method`` over the scene's obstacle specs, with the task's parameters (None for ``"none"``)."""
+    if method == "none":
+        return None
+    return make_handler(method, scene_fields(obstacles), robot=robot, margin=margin, **method_params(task, method))
