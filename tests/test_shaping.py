@@ -292,6 +292,49 @@ def test_non_convex_fields_are_checked_at_the_end_of_the_step():
     assert ball(x + 1.0 * v).item() < 0  # the whole step would have left the ball
 
 
+def test_a_failed_check_is_cut_close_to_the_largest_step_that_passes():
+    """Sliding inside a sphere: the line search lands within 70 % of the largest passing step in at most 3 checks.
+
+    (Halving from the whole step lands anywhere down to half of it: 58–93 % here, after 4–9 checks.)
+    """
+    from casf import Negation
+
+    ball = Negation(Sphere([0.0, 0.0], 1.0))
+    shaper = CASF(ball, schedule="barrier", alpha=1e-300, kappa=1e-6)
+    checks = []
+    evaluate = shaper.constraints.checked_t
+    shaper.constraints.checked_t = lambda x: checks.append(1) or evaluate(x)
+    for y, speed in ((0.999, 1.0), (0.9, 1.0), (0.99, 10.0), (0.5, 3.0)):
+        x = torch.tensor([[0.0, y]], dtype=F64)
+        v = torch.tensor([[speed, 0.0]], dtype=F64)
+        u = shaper(x, v)
+        floor = 0.1 * ball(x).item()
+        lo, hi = 0.0, 1.0  # the largest h with ball(x + h u) >= floor, by bisection
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if ball(x + mid * u).item() >= floor else (lo, mid)
+        checks.clear()
+        x_next, h = shaper.euler_step(x, v, 1.0)
+        assert 0.7 * lo <= h.item() <= lo and ball(x_next).item() >= floor, (y, speed, h.item(), lo)
+        assert len(checks) <= 3, (y, speed, len(checks))
+
+
+def test_the_distances_rounding_is_not_a_loss():
+    """In the margin band of a polygon, sliding along a diagonal edge loses nothing but rounding: whole steps."""
+    from casf import Polygon
+
+    diamond = Polygon([[0.0, 0.0], [1.0, 1.0], [0.0, 2.0], [-1.0, 1.0]])
+    shaper = CASF(diamond, schedule="barrier", margin=2e-3)
+    g = torch.Generator().manual_seed(0)
+    along = torch.rand(200, generator=g, dtype=F64) * 0.6 + 0.2
+    out = torch.rand(200, generator=g, dtype=F64) * 1e-3  # below the margin: d − margin < 0
+    x = torch.stack([along + out / 2**0.5, along - out / 2**0.5], -1)
+    v = torch.tensor([[0.1, 0.1]], dtype=F64).expand(200, 2)
+    x_next, h = shaper.euler_step(x, v, 1.0)
+    assert (h == 1.0).all(), h.min()
+    assert (diamond(x_next) >= diamond(x) - 1e-12).all()
+
+
 def test_euler_step_advances_each_sample_at_its_own_pace():
     """A sample pressed against a wall takes short steps; one in free space takes the whole step."""
     from casf.integrators import handler_euler
