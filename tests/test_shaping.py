@@ -4,7 +4,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from casf import CASF, Box, HalfSpace, InsideBox, Sphere
@@ -292,31 +292,51 @@ def test_non_convex_fields_are_checked_at_the_end_of_the_step():
     assert ball(x + 1.0 * v).item() < 0  # the whole step would have left the ball
 
 
-def test_a_failed_check_is_cut_close_to_the_largest_step_that_passes():
-    """Sliding inside a sphere: the line search lands within 70 % of the largest passing step in at most 3 checks.
+def _line_search(loss, allowance: float) -> tuple[float, int]:
+    """The check loop of a robot's rows on one synthetic loss ℓ(s): (the accepted step, the checks it took)."""
+    from casf.shaping.casf import _cut_step
 
-    (Halving from the whole step lands anywhere down to half of it: 58–93 % here, after 4–9 checks.)
+    h, last, checks = torch.ones(1, dtype=F64), None, 0
+    allow = torch.full((1, 1), allowance, dtype=F64)
+    while True:
+        checks += 1
+        lost = torch.tensor([[loss(h.item())]], dtype=F64)
+        if lost.item() <= allowance or checks > 30:
+            return h.item(), checks
+        h, last = _cut_step(h, lost, allow, last), (h, lost)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-1.0, 10.0), st.floats(0.0, 100.0), st.floats(1e-4, 1.0))
+def test_the_line_search_finds_most_of_the_largest_passing_step_in_three_checks(a, c, allowance):
+    """ℓ(s) = a s + c s² (first order plus curvature, a robot row's form): ≤ 3 checks, never below 45 % of the largest passing step.
+
+    Halving from the whole step lands anywhere down to half of it too, but after up to log₂(1 / s*) + 1 checks.
     """
-    from casf import Negation
+    assume(a + c > allowance)  # the whole step fails
+    h, checks = _line_search(lambda s: a * s + c * s * s, allowance)
+    largest = (2 * allowance / (a + math.sqrt(a * a + 4 * c * allowance)) if a > 0 else
+               (-a + math.sqrt(a * a + 4 * c * allowance)) / (2 * c))
+    assert a * h + c * h * h <= allowance * (1 + 1e-12)
+    assert 0.45 * largest <= h <= largest * (1 + 1e-12) and checks <= 3, (h, largest, checks)
 
-    ball = Negation(Sphere([0.0, 0.0], 1.0))
-    shaper = CASF(ball, schedule="barrier", alpha=1e-300, kappa=1e-6)
-    checks = []
-    evaluate = shaper.constraints.checked_t
-    shaper.constraints.checked_t = lambda x: checks.append(1) or evaluate(x)
-    for y, speed in ((0.999, 1.0), (0.9, 1.0), (0.99, 10.0), (0.5, 3.0)):
-        x = torch.tensor([[0.0, y]], dtype=F64)
-        v = torch.tensor([[speed, 0.0]], dtype=F64)
-        u = shaper(x, v)
-        floor = 0.1 * ball(x).item()
-        lo, hi = 0.0, 1.0  # the largest h with ball(x + h u) >= floor, by bisection
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if ball(x + mid * u).item() >= floor else (lo, mid)
-        checks.clear()
-        x_next, h = shaper.euler_step(x, v, 1.0)
-        assert 0.7 * lo <= h.item() <= lo and ball(x_next).item() >= floor, (y, speed, h.item(), lo)
-        assert len(checks) <= 3, (y, speed, len(checks))
+
+@pytest.mark.parametrize("a, c", [(0.0, 1e4), (50.0, 0.0), (20.0, 3e3)])
+def test_the_line_search_lands_near_a_small_step(a, c):
+    """Curvature, first order, both: a passing step of about 1 % of the first trial is found within 90 % ± rounding in 3 checks."""
+    allowance = 1.0
+    h, checks = _line_search(lambda s: a * s + c * s * s, allowance)
+    largest = 2 * allowance / (a + math.sqrt(a * a + 4 * c * allowance))
+    assert 0.89 * largest <= h <= largest and checks <= 3, (h, largest, checks)
+
+
+def test_the_line_search_bisects_a_row_without_clearance():
+    """A row on its constraint (allowance 0) has no clearance to model: the next trial is half the step."""
+    from casf.shaping.casf import _cut_step
+
+    h = torch.tensor([0.4], dtype=F64)
+    cut = _cut_step(h, torch.tensor([[1e-3], [0.0]], dtype=F64), torch.tensor([[0.0], [0.5]], dtype=F64), None)
+    assert cut.item() == pytest.approx(0.9 * 0.2)
 
 
 def test_the_distances_rounding_is_not_a_loss():

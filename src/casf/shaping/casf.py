@@ -16,11 +16,11 @@ from casf.shaping.steps import ROUNDING, step_bound
 
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
-MAX_SHRINKS = 30  # failed end-of-step checks before the sample holds
-CHECK_ROUNDING = 16  # × eps: a checked distance's own rounding (3.6e-15 in float64), not a loss
+MAX_SHRINKS = 30  # failed end-of-step checks before the sample holds (halving: 2⁻³⁰ ≈ 1e-9)
+CHECK_ROUNDING = 16  # × eps: a checked distance's own rounding (3.6e-15 in float64), not a loss ...
+CHECK_DEPTH = 1e-6  # ... where the distance is below −CHECK_DEPTH (a state well inside, as a robot's measured start in the margin band)
 SHRINK_SAFETY = 0.9  # a failed step is cut to this fraction of the largest step its loss model allows ...
 MAX_SHRINK = 0.9  # ... and to at most this fraction of itself
-FIT_SPAN = 10.0  # two failed trials at most this factor apart fit the loss's first- and second-order terms
 
 
 class CASF(ConstraintHandler):
@@ -187,7 +187,7 @@ class CASF(ConstraintHandler):
         bound of :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
         Checked rows (non-convex components; a robot's body points) are re-evaluated at x⁺: where
         one ends below d − θ d⁺ (for d > 0: more than the fraction θ of its clearance lost;
-        inside: deeper), h is cut by the line search of :func:`_cut_step` — never below the
+        inside: deeper), h is cut (see :meth:`_check_step_t`) — never below the
         proven curvature bound where the rows have one (a step at that bound is kept unchecked) —
         at most ``MAX_SHRINKS`` times, then 0 (the sample holds its state, which is safe). Each
         check costs one evaluation of the checked distances. Paper schedule: the plain step h = dt.
@@ -205,25 +205,29 @@ class CASF(ConstraintHandler):
     def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor) -> Tensor:
         """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
 
-        A failed step is cut by :func:`_cut_step` (a line search on the measured losses) and checked
-        again, but never below the provable curvature bound where the rows have one (a step at that
-        bound is accepted unchecked); without one, after ``MAX_SHRINKS`` failures the sample gets h = 0.
+        A failed step is cut and checked again: halved for non-convex fields (whose losses may be
+        anything: 0 along one wall of a polygon, then steep past its corner), and for a robot's body
+        points by :func:`_cut_step`, a line search on the measured losses whose model a s + c s² is
+        the structure of their proven bound (first order plus the kinematics' curvature). Never below
+        that bound where the rows have one (a step at it is accepted unchecked); without one, after
+        ``MAX_SHRINKS`` failures the sample gets h = 0.
         """
         allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
         eps = torch.finfo(h.dtype).eps
         speed = (vt * vt).sum(0).sqrt()  # (B,)
+        deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         proven = None  # computed at the first failed check (most steps pass at once)
         last = None  # the previous failed (h, losses)
         for _ in range(MAX_SHRINKS + 1):
             loss = rows.checked - (self.constraints.checked_t(xt + h * ut) - self.margin)  # (C, B)
             rounding = eps * (CHECK_ROUNDING + ROUNDING * h * speed)  # the distances' and the approach's rounding
-            failed = (loss > allowance + rounding).any(0)  # (B,)
+            failed = (loss > allowance + deep * rounding).any(0)  # (B,)
             if proven is None and bool(failed.any()):
                 proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
             bad = failed if proven is None else failed & (h > proven)
             if not bool(bad.any()):
                 return h
-            cut = _cut_step(h, loss, allowance, last)
+            cut = 0.5 * h if rows.curvature is None else _cut_step(h, loss, allowance, last)
             last = (h, loss)
             h = torch.where(bad, torch.maximum(cut, torch.minimum(proven, h)), h)
         return torch.where(bad, torch.minimum(proven, h), h)
@@ -295,30 +299,28 @@ def _cut_step(h: Tensor, loss: Tensor, allowance: Tensor, last: tuple[Tensor, Te
     Each failing row's loss is modelled as ℓ(s) = a s + c s² (first-order approach plus curvature) and
     the step cut to ``SHRINK_SAFETY`` × the largest s that keeps every failing row within its allowance A:
 
-    - first failure: c alone, s = h √(A / ℓ(h)) (a curvature-limited step, as along a concave boundary
-      or on a rotating link, then passes at once);
-    - later failures: a and c fitted through the last two trials, ℓ(s)/s = a + c s, where they lie
-      within a factor ``FIT_SPAN`` of each other (a loss need only be quadratic over a short span;
-      further apart, c alone again from the last trial); where the fit has c <= 0 or no root below h,
-      the secant s = h A / ℓ(h), which passes whenever ℓ(s)/s is non-decreasing (any convex loss through 0).
+    - first failure: c alone, s = h √(A / ℓ(h)), but at least h / 2 (a mild failure is cut just enough;
+      after a steep one the next trial, h / 2, gives the fit below its second point);
+    - later failures: a and c fitted through the last two trials, ℓ(s)/s = a + c s; where the fit has
+      c <= 0 or no root below h, the secant s = h A / ℓ(h), which passes whenever ℓ(s)/s is
+      non-decreasing (any convex loss through 0).
 
-    A row on or inside its constraint (A = 0) that loses more than rounding gets s = 0: the sample
-    takes the proven bound, or holds. Every cut is at most ``MAX_SHRINK`` × h, so the trials shrink
-    geometrically whatever the model says; the check, not the model, decides what is accepted.
+    A row on or inside its constraint (A = 0) has no clearance to model: it is bisected, s = h / 2.
+    Every cut is at most ``MAX_SHRINK`` × h, so the trials shrink geometrically whatever the model says;
+    the check, not the model, decides what is accepted.
     """
     tiny = torch.finfo(h.dtype).tiny
     ratio = allowance / loss.clamp_min(tiny)
-    curvature_only = h * ratio.sqrt()
     if last is None:
-        guess = curvature_only
+        guess = h * ratio.sqrt().clamp_min(0.5)
     else:
         h0, loss0 = last
         slope = (loss0 / h0 - loss / h) / (h0 - h)  # c  (h < h0: every cut shrinks)
         rate = loss / h - slope * h  # a
         root = (rate * rate + 4.0 * slope.clamp_min(0.0) * allowance).sqrt()
         fitted = torch.where(rate > 0, 2.0 * allowance / (rate + root).clamp_min(tiny), (root - rate) / (2.0 * slope).clamp_min(tiny))
-        fitted = torch.where((slope > 0) & (fitted < h), fitted, h * ratio)
-        guess = torch.where(h >= h0 / FIT_SPAN, fitted, curvature_only)
+        guess = torch.where((slope > 0) & (fitted < h), fitted, h * ratio)
+    guess = torch.where(allowance > 0, guess, 0.5 * h)  # no clearance to model: bisect (a corner of a polygon, say)
     step = torch.where(loss > allowance, guess, torch.full_like(guess, float("inf"))).amin(0)
     return torch.minimum(SHRINK_SAFETY * step, MAX_SHRINK * h)
 
