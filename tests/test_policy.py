@@ -114,6 +114,24 @@ def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
     assert torch.equal(first, policy.predict(obs[:, [0, 0]], start)[:, 0])
 
 
+def test_a_plan_encodes_its_history_once_and_streams_the_plain_euler_integration():
+    """The encoder runs once per plan; the actions are those of Euler steps on velocity() (to rounding: h is a tensor there)."""
+    policy = trained(tiny_config(steps=20, steps_per_action=3, integrator="euler"))[1].policy
+    obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]]), torch.tensor([[0.13, 0.0]])
+    calls = []
+    policy.net.encoder.register_forward_hook(lambda *_: calls.append(1))
+    streamed = policy.predict(obs, start)
+    assert len(calls) == 1
+    c = policy.config
+    obs_n, dt = policy.obs_normalizer.normalize(obs), 1.0 / ((c.pred_horizon - 1) * c.steps_per_action)
+    a, t, expected = start, torch.zeros(1), []
+    for _ in range(c.action_horizon):
+        for _ in range(c.steps_per_action):
+            a, t = a + dt * policy.velocity(a, t, obs_n), t + dt
+        expected.append(a)
+    torch.testing.assert_close(streamed, torch.stack(expected, 1), rtol=1e-6, atol=1e-7)
+
+
 def test_shaping_hook_is_called_on_every_integration_step():
     policy = trained(tiny_config(steps=20))[1].policy
 

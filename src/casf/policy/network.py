@@ -67,7 +67,11 @@ class VelocityNet(nn.Module):
         self.out = nn.Sequential(nn.LayerNorm(hidden), nn.Linear(hidden, action_dim))
 
     def forward(self, a: Tensor, t: Tensor, obs: Tensor) -> Tensor:
-        cond = torch.cat([self.time(t), self.encoder(obs)], dim=-1)
+        return self.flow(a, t, self.encoder(obs))
+
+    def flow(self, a: Tensor, t: Tensor, features: Tensor) -> Tensor:
+        """v_θ from the encoded observation ``features`` (B, hidden): an integration encodes its history once."""
+        cond = torch.cat([self.time(t), features], dim=-1)
         h = self.inp(a)
         for block in self.blocks:
             h = block(h, cond)

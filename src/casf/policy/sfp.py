@@ -108,10 +108,18 @@ class StreamingFlowPolicy(nn.Module):
         Computed in the network's dtype and returned in a's: a float32 network can drive a float64
         integration (the shaping's guarantee wants float64; the network does not).
         """
+        return self._velocity(a, t, self._features(obs_n))
+
+    def _features(self, obs_n: Tensor) -> Tensor:
+        """The encoded normalised history (B, hidden), in the network's dtype."""
+        return self.net.encoder(obs_n.to(self.action_normalizer.lo.dtype))
+
+    def _velocity(self, a: Tensor, t: Tensor | float, features: Tensor) -> Tensor:
+        """:meth:`velocity` from encoded features: the same numbers, without re-encoding the history at every step."""
         net_dtype = self.action_normalizer.lo.dtype
         a_net = a.to(net_dtype)
         t_batch = torch.as_tensor(t, dtype=net_dtype, device=a.device).expand(a.shape[:1])
-        v_n = self.net(self.action_normalizer.normalize(a_net), t_batch, obs_n.to(net_dtype))
+        v_n = self.net.flow(self.action_normalizer.normalize(a_net), t_batch, features)
         return (self.action_normalizer.scale(a_net) * v_n).to(a.dtype)
 
     def stream(
@@ -141,16 +149,16 @@ class StreamingFlowPolicy(nn.Module):
     @torch.no_grad()
     def _integrate(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None, horizon: int) -> Iterator[Tensor]:
         c = self.config
-        obs_n = self.obs_normalizer.normalize(obs)
+        features = self._features(self.obs_normalizer.normalize(obs))  # once per plan (an image encoder: once, not per step)
         step = stepper(c.integrator)
         dt = 1.0 / ((c.pred_horizon - 1) * c.steps_per_action)
 
         def field(a: Tensor, t: float) -> Tensor:
-            v = self.velocity(a, t, obs_n)
+            v = self._velocity(a, t, features)
             return v if handler is None else handler(a, v)
 
         def nominal(a: Tensor, t: Tensor) -> Tensor:
-            return self.velocity(a, t, obs_n)
+            return self._velocity(a, t, features)
 
         shaper = NoShaping() if handler is None else handler
         a, t = start, 0.0
