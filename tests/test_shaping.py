@@ -330,13 +330,18 @@ def test_the_line_search_lands_near_a_small_step(a, c):
     assert 0.89 * largest <= h <= largest and checks <= 3, (h, largest, checks)
 
 
-def test_the_line_search_bisects_a_row_without_clearance():
-    """A row on its constraint (allowance 0) has no clearance to model: the next trial is half the step."""
+@pytest.mark.parametrize("a, c, expected", [(-1.0, 50.0, 0.9 * 1.0 / 50.0), (1e-3, 50.0, 0.0), (0.5, 0.0, 0.0)])
+def test_a_row_without_clearance_is_bisected_once_then_fitted(a, c, expected):
+    """Allowance 0 (on or inside): the first failure halves; the second fits ℓ = a s + c s² and steps to −a/c or gives up (0)."""
     from casf.shaping.casf import _cut_step
 
-    h = torch.tensor([0.4], dtype=F64)
-    cut = _cut_step(h, torch.tensor([[1e-3], [0.0]], dtype=F64), torch.tensor([[0.0], [0.5]], dtype=F64), None)
-    assert cut.item() == pytest.approx(0.9 * 0.2)
+    zero = torch.zeros(1, 1, dtype=F64)
+    h0 = torch.tensor([0.4], dtype=F64)
+    loss = lambda s: torch.tensor([[a * s + c * s * s]], dtype=F64)  # noqa: E731
+    h1 = _cut_step(h0, loss(0.4), zero, None)
+    assert h1.item() == pytest.approx(0.9 * 0.2) and loss(h1.item()).item() > 0  # still failing
+    h2 = _cut_step(h1, loss(h1.item()), zero, (h0, loss(0.4)))
+    assert h2.item() == pytest.approx(expected, abs=1e-12)
 
 
 def test_the_distances_rounding_is_not_a_loss():

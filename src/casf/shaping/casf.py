@@ -305,14 +305,17 @@ def _cut_step(h: Tensor, loss: Tensor, allowance: Tensor, last: tuple[Tensor, Te
       c <= 0 or no root below h, the secant s = h A / ℓ(h), which passes whenever ℓ(s)/s is
       non-decreasing (any convex loss through 0).
 
-    A row on or inside its constraint (A = 0) has no clearance to model: it is bisected, s = h / 2.
+    A row on or inside its constraint (A = 0) is bisected on its first failure (s = h / 2); after that the
+    fit gives s = −a / c where the row departs at first order (a < 0) and curvature brings it back, and 0
+    where it approaches (a >= 0: no step passes, the sample takes the proven bound) — where bisecting
+    used to go on down to that bound, one check at a time.
     Every cut is at most ``MAX_SHRINK`` × h, so the trials shrink geometrically whatever the model says;
     the check, not the model, decides what is accepted.
     """
     tiny = torch.finfo(h.dtype).tiny
     ratio = allowance / loss.clamp_min(tiny)
-    if last is None:
-        guess = h * ratio.sqrt().clamp_min(0.5)
+    if last is None:  # c alone; a row without clearance (A = 0): bisect, for a second point to fit
+        guess = torch.where(allowance > 0, h * ratio.sqrt().clamp_min(0.5), 0.5 * h)
     else:
         h0, loss0 = last
         slope = (loss0 / h0 - loss / h) / (h0 - h)  # c  (h < h0: every cut shrinks)
@@ -320,7 +323,6 @@ def _cut_step(h: Tensor, loss: Tensor, allowance: Tensor, last: tuple[Tensor, Te
         root = (rate * rate + 4.0 * slope.clamp_min(0.0) * allowance).sqrt()
         fitted = torch.where(rate > 0, 2.0 * allowance / (rate + root).clamp_min(tiny), (root - rate) / (2.0 * slope).clamp_min(tiny))
         guess = torch.where((slope > 0) & (fitted < h), fitted, h * ratio)
-    guess = torch.where(allowance > 0, guess, 0.5 * h)  # no clearance to model: bisect (a corner of a polygon, say)
     step = torch.where(loss > allowance, guess, torch.full_like(guess, float("inf"))).amin(0)
     return torch.minimum(SHRINK_SAFETY * step, MAX_SHRINK * h)
 
