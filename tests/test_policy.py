@@ -2,12 +2,15 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import torch
 
+import casf
 from casf import ConstraintHandler
 from casf.data import make_windows
 from casf.integrators import integrate
@@ -294,6 +297,9 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     report = json.loads(out.read_text())
     assert {r["method"] for r in report["rows"]} == {"none", "projection", "cbf", "casf", "casf-barrier", "casf-directional"}
     assert report["seed"] == 0 and "torch" in report["environment"] and report["command"].startswith("casf bench lasa")
+    root = Path(casf.__file__).resolve().parents[2]
+    if (root / ".git").exists():  # a checkout: the JSON names the commit it ran from
+        assert re.fullmatch("[0-9a-f]{40}", report["environment"]["source"]["commit"])
     barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
     assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
     assert "masked F.D. vs unshaped SFP" in done.stdout
