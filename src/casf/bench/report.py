@@ -23,6 +23,8 @@ def _version(package: str) -> str | None:
 def source() -> dict | None:
     """The git commit casf runs from and whether its sources differ from it (None outside a git checkout)."""
     root = Path(__file__).resolve().parents[3]  # <root>/src/casf/bench/report.py
+    if not (root / "src" / "casf").is_dir():  # installed, not a checkout
+        return None
 
     def git(*args: str) -> str | None:
         try:
@@ -32,7 +34,7 @@ def source() -> dict | None:
         return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    if commit is None or not (root / "src" / "casf").is_dir():
+    if commit is None:
         return None
     return {"commit": commit, "modified": bool(git("status", "--porcelain", "--", "src"))}
 

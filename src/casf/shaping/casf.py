@@ -12,7 +12,7 @@ from casf.fields import ConstraintRows, DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
-from casf.shaping.steps import ROUNDING, step_bound
+from casf.shaping.steps import approach_rounding, step_bound
 
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
@@ -213,15 +213,14 @@ class CASF(ConstraintHandler):
         ``MAX_SHRINKS`` failures the sample gets h = 0.
         """
         allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
-        eps = torch.finfo(h.dtype).eps
-        speed = (vt * vt).sum(0).sqrt()  # (B,)
+        distance_rounding = CHECK_ROUNDING * torch.finfo(h.dtype).eps
+        tau = approach_rounding(vt)  # (B,): as in the tangent bound, a step may sink by h τ
         deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         proven = None  # computed at the first failed check (most steps pass at once)
         last = None  # the previous failed (h, losses)
         for _ in range(MAX_SHRINKS + 1):
             loss = rows.checked - (self.constraints.checked_t(xt + h * ut) - self.margin)  # (C, B)
-            rounding = eps * (CHECK_ROUNDING + ROUNDING * h * speed)  # the distances' and the approach's rounding
-            failed = (loss > allowance + deep * rounding).any(0)  # (B,)
+            failed = (loss > allowance + deep * (distance_rounding + h * tau)).any(0)  # (B,)
             if proven is None and bool(failed.any()):
                 proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
             bad = failed if proven is None else failed & (h > proven)

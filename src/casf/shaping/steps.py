@@ -25,6 +25,11 @@ from casf.fields import ConstraintRows
 ROUNDING = 256  # τ / (eps ‖v‖)
 
 
+def approach_rounding(vt: Tensor) -> Tensor:
+    """τ = ``ROUNDING`` eps ‖v‖ (B,) for velocities vt (D, B): approach speeds below it are rounding."""
+    return ROUNDING * torch.finfo(vt.dtype).eps * (vt * vt).sum(0).sqrt()
+
+
 def row_step_bounds(d: Tensor, approach: Tensor, quad: Tensor | None, theta: float) -> Tensor:
     """Per row, the largest h with quad h² + approach h <= θ d⁺ (+inf if no h is limited); shapes broadcast."""
     room = theta * d.clamp_min(0.0)
@@ -43,8 +48,7 @@ def step_bound(rows: ConstraintRows, ut: Tensor, vt: Tensor, theta: float, curva
 
     ``curvature=False`` drops the second-order terms: the first-order step, to be checked at its end.
     """
-    eps = torch.finfo(vt.dtype).eps
-    tol = ROUNDING * eps * (vt * vt).sum(0).sqrt()  # (B,)
+    tol = approach_rounding(vt)  # (B,)
     normal = -(rows.n * ut.unsqueeze(0)).sum(1)  # (R, B)
     if rows.rate is not None:
         normal = rows.rate * normal
