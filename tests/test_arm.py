@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from casf.arm.demos import expert_plans, generate_demos, load_demos, save_demos
+from casf.arm.demos import PERTURBED_RAMP, PERTURBED_TIME, command_noise, expert_plans, generate_demos, load_demos, save_demos
 from casf.arm.policy import REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS, arm_config, load_arm_policy, train_arm
 from casf.arm.scenarios import EE_CLEAR, place_obstacles
 from casf.arm.sim import ArmSim
@@ -60,6 +60,29 @@ def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="checkpoint"):
         load_demos(tmp_path / "missing.safetensors")
+
+
+def test_perturbed_demonstrations_leave_the_plan_and_are_labelled_with_it(panda, tmp_path):
+    demos = generate_demos(panda, "hammer", count=1, perturbed=1, noise=0.03)
+    assert demos.perturbed == 1 and len(demos.seeds) == 2 and demos.seeds[1] != demos.seeds[0]
+    _, (plan,) = expert_plans(panda, "hammer", demos.seeds[1:])
+    np.testing.assert_array_equal(demos.targets[1], plan[1:])  # the label is the clean plan ...
+    clean = generate_demos(panda, "hammer", count=1, seed=0)
+    np.testing.assert_array_equal(clean.observations[0], demos.observations[0])  # (the clean ones are unchanged)
+    q = demos.observations[1][:, :7]
+    assert np.abs(q[1:] - plan[1:len(q)]).max() > 0.03  # ... while the arm was driven off it
+    loaded = load_demos(save_demos(demos, tmp_path / "p.safetensors"))
+    assert loaded.perturbed == 1 and loaded.seeds == demos.seeds
+
+
+def test_command_noise_is_seeded_faded_in_and_of_the_stated_size():
+    eta = command_noise(7, 4000, seed=3, noise=0.05)
+    np.testing.assert_array_equal(eta, command_noise(7, 4000, seed=3, noise=0.05))
+    assert not np.array_equal(eta, command_noise(7, 4000, seed=4, noise=0.05))
+    assert (eta[0] == 0).all() and np.abs(eta[1]).max() < 0.05 / PERTURBED_RAMP * 3
+    assert 0.04 < eta[1000:].std() < 0.06  # stationary std σ
+    lag1 = np.corrcoef(eta[1000:-1].ravel(), eta[1001:].ravel())[0, 1]
+    assert abs(lag1 - np.exp(-0.05 / PERTURBED_TIME)) < 0.01  # correlated over τ, not white: a smooth push
 
 
 def test_the_computed_torque_controller_tracks_a_ramp(panda):
@@ -121,6 +144,7 @@ def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, caps
     cases = [
         (["gen-demos", "--task", "juggle"], "unknown task 'juggle'"),
         (["gen-demos", "--robot", "kuka"], "unknown robot 'kuka'"),
+        (["gen-demos", "--task", "hammer", "--perturbed", "-1"], "--perturbed must be >= 0"),
         (["train", "arm", "--robot", "ur5e", "--task", "hammer", "--demos", str(demos), "--out", str(tmp_path / "x")],
          "holds panda/hammer demonstrations"),
         (["bench", "arm", "--robot", "ur5e", "--task", "hammer", "--policy", str(policy)], "policy for robot 'panda'"),

@@ -33,20 +33,24 @@ def _task(name: str) -> str:
 def cmd_gen_demos(args) -> None:
     from tqdm.auto import tqdm
 
-    from casf.arm.demos import generate_demos, save_demos
+    from casf.arm.demos import PERTURBED_NOISE, generate_demos, save_demos
 
     robot, task = _robot(args.robot), _task(args.task)
-    bar = tqdm(total=args.count, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
+    noise = PERTURBED_NOISE if args.noise is None else args.noise
+    if args.perturbed < 0 or not noise > 0.0:
+        raise ValueError(f"--perturbed must be >= 0 and --noise > 0, got {args.perturbed} and {noise}")
+    bar = tqdm(total=args.count + args.perturbed, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
 
     def progress(kept: int, attempts: int) -> None:
         bar.n = kept
         bar.set_postfix(attempts=attempts)
         bar.refresh()
 
-    demos = generate_demos(robot, task, args.count, seed=args.seed, progress=progress)
+    demos = generate_demos(robot, task, args.count, seed=args.seed, progress=progress, perturbed=args.perturbed, noise=noise)
     bar.close()
     out = args.out or f"{args.robot}_{task}.safetensors"
-    print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations kept of {demos.attempts} expert replays")
+    print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations ({demos.perturbed} perturbed) kept of "
+          f"{demos.attempts} expert replays")
 
 
 def cmd_train_arm(args) -> None:
@@ -144,6 +148,9 @@ def add_arm_commands(sub, bench, train) -> None:
     gen = sub.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
     _robot_and_task(gen)
     gen.add_argument("--count", type=int, default=50, help="successful demonstrations to keep")
+    gen.add_argument("--perturbed", type=int, default=0,
+                     help="then this many executed with command noise, labelled with the clean plan (DART; default 0)")
+    gen.add_argument("--noise", type=float, help="the perturbation's std per joint, rad (default casf.arm.demos.PERTURBED_NOISE)")
     gen.add_argument("--out", help="the .safetensors (default ROBOT_TASK.safetensors)")
     gen.add_argument("--seed", type=int, default=0)
     gen.add_argument("--no-progress", action="store_true")

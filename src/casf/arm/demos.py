@@ -1,11 +1,18 @@
 """Scripted demonstrations: the expert's end-effector plan, solved to joint targets by IK, replayed under physics.
 
-    demos = generate_demos(robot, "pillar", count=50, seed=0)   # kept only where the replay succeeds
+    demos = generate_demos(robot, "pillar", count=50, seed=0, perturbed=100)   # kept only where the replay succeeds
     save_demos(demos, "panda_pillar.safetensors"); load_demos(path)
 
-Instance seeds are ``seed * 10_000 + k`` for k = 0, 1, … (attempts), so the benchmark's episode
-seeds (100_000 + i) never coincide with a demonstration's for seeds below 10. Stored as
-safetensors (flat arrays + episode ends) with a JSON beside them: robot, task, dt, seeds, features.
+Perturbed demonstrations (DART, Laskey et al. 2017): the expert's plan is executed with
+Ornstein–Uhlenbeck noise on the commanded joints, η_j = a η_{j−1} + √(1 − a²) σ ε_j,
+a = exp(−dt / τ), faded in over the first steps, while the recorded targets stay the clean plan.
+The observations then show states off the plan, each labelled with the way back to it: what a
+policy needs after a constraint has pushed the arm aside, which clean demonstrations never show.
+
+Instance seeds are ``seed * 10_000 + k`` for k = 0, 1, … (attempts; perturbed ones from
+``PERTURBED_OFFSET``), so the benchmark's episode seeds (100_000 + i) never coincide with a
+demonstration's for seeds below 10. Stored as safetensors (flat arrays + episode ends) with a
+JSON beside them: robot, task, dt, seeds, features, the number of perturbed episodes (stored last).
 """
 
 from __future__ import annotations
@@ -28,6 +35,10 @@ DT = 0.05  # s, the control period (20 Hz)
 SEED_STRIDE = 10_000
 START_NOISE = 0.02  # rad: every episode starts at home + N(0, START_NOISE²) per joint
 POSTURE_NOISE = 0.3  # rad: the expert's null-space posture, home + N(0, POSTURE_NOISE²) per joint and seed
+PERTURBED_NOISE = 0.05  # rad: σ, the stationary std of the perturbed demonstrations' command noise per joint
+PERTURBED_TIME = 1.0  # s: τ, its correlation time
+PERTURBED_RAMP = 5  # control steps over which it fades in (each perturbed episode starts as the expert's)
+PERTURBED_OFFSET = 5_000  # the perturbed instances' seeds: seed * SEED_STRIDE + PERTURBED_OFFSET + k
 
 
 @dataclass
@@ -41,6 +52,7 @@ class ArmDemos:
     targets: list[np.ndarray]
     seeds: list[int]
     attempts: int
+    perturbed: int = 0  # the last ``perturbed`` episodes were executed with command noise (labels: the clean plan)
 
     @property
     def dof(self) -> int:
@@ -76,31 +88,68 @@ def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT) -> t
     return instances, [np.concatenate([starts[k, None].numpy(), q[k, 1: len(p)].numpy()]) for k, p in enumerate(paths)]
 
 
+def command_noise(dof: int, steps: int, seed: int, noise: float = PERTURBED_NOISE, dt: float = DT) -> np.ndarray:
+    """The perturbation of one episode's commands (steps, dof): Ornstein–Uhlenbeck noise of stationary std
+    ``noise`` and correlation time :data:`PERTURBED_TIME`, faded in over :data:`PERTURBED_RAMP` steps, from the seed."""
+    rng = np.random.default_rng([13, seed])
+    a = np.exp(-dt / PERTURBED_TIME)
+    kicks = np.sqrt(1.0 - a * a) * noise * rng.standard_normal((steps, dof))
+    eta = kicks.copy()
+    for j in range(1, steps):  # a recursion over time, not over a batch
+        eta[j] += a * eta[j - 1]
+    return np.minimum(1.0, np.arange(steps) / PERTURBED_RAMP)[:, None] * eta
+
+
 def generate_demos(robot: Robot, task: str, count: int = 50, seed: int = 0, dt: float = DT, max_attempts: int | None = None,
-                   progress: Callable[[int, int], None] | None = None) -> ArmDemos:
-    """``count`` successful demonstrations of ``task`` (attempts until then, at most ``max_attempts`` = 3 count)."""
+                   progress: Callable[[int, int], None] | None = None, perturbed: int = 0,
+                   noise: float = PERTURBED_NOISE) -> ArmDemos:
+    """``count`` successful demonstrations of ``task`` (attempts until then, at most ``max_attempts`` = 3 count),
+    then ``perturbed`` successful ones executed with :func:`command_noise` of std ``noise`` (at most 8 × perturbed
+    attempts; success is judged on the perturbed execution, the recorded targets are the clean plan)."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
-    max_attempts = max_attempts or 3 * count
-    observations, targets, seeds, attempt = [], [], [], 0
-    while len(seeds) < count and attempt < max_attempts:
-        batch = list(range(attempt, min(attempt + count, max_attempts)))
-        instances, plans = expert_plans(robot, task, [seed * SEED_STRIDE + k for k in batch], dt)
+    if perturbed < 0 or not noise > 0.0:
+        raise ValueError(f"perturbed must be >= 0 and noise > 0, got {perturbed} and {noise}")
+    observations, targets, seeds = [], [], []
+    total = count + perturbed
+
+    def report(attempts: int) -> None:
+        if progress:
+            progress(len(seeds), attempts)
+
+    clean = _kept_replays(robot, task, count, seed * SEED_STRIDE, max_attempts or 3 * count, dt, 0.0, observations, targets,
+                          seeds, report)
+    if len(seeds) < count:
+        raise RuntimeError(f"only {len(seeds)} of {clean} expert replays of {task!r} on {robot.name} succeeded (wanted {count})")
+    noisy = _kept_replays(robot, task, perturbed, seed * SEED_STRIDE + PERTURBED_OFFSET, 8 * perturbed, dt, noise,
+                          observations, targets, seeds, lambda n: report(clean + n))
+    if len(seeds) < total:
+        raise RuntimeError(f"only {len(seeds) - count} of {noisy} perturbed expert replays of {task!r} on {robot.name} "
+                           f"succeeded (wanted {perturbed}; try a smaller noise than {noise} rad)")
+    return ArmDemos(robot.name, task, dt, observations, targets, seeds, clean + noisy, perturbed)
+
+
+def _kept_replays(robot: Robot, task: str, count: int, first_seed: int, max_attempts: int, dt: float, noise: float,
+                  observations: list, targets: list, seeds: list, report: Callable[[int], None]) -> int:
+    """Replay the expert's plans from ``first_seed`` on (commands perturbed where ``noise`` > 0), appending the
+    successful ones until ``count`` are kept or ``max_attempts`` tried; returns the attempts."""
+    wanted, attempt = len(seeds) + count, 0
+    while len(seeds) < wanted and attempt < max_attempts:
+        batch = range(attempt, min(attempt + count, max_attempts))
+        instances, plans = expert_plans(robot, task, [first_seed + k for k in batch], dt)
         for instance, plan in zip(instances, plans):
             attempt += 1
-            replay = iter(plan[1:])
+            commands = plan[1:] + command_noise(robot.dof, len(plan) - 1, instance.seed, noise, dt) if noise else plan[1:]
+            replay = iter(commands)
             result = run_episode(robot, instance, [], lambda obs, q, replay=replay: next(replay), len(plan) - 1, dt, q0=plan[0])
-            if result.success and len(seeds) < count:
+            if result.success and len(seeds) < wanted:
                 observations.append(result.observations[:-1])
-                targets.append(result.targets)
+                targets.append(plan[1:].copy())  # the clean plan: the way back from wherever the noise took the arm
                 seeds.append(instance.seed)
-            if progress:
-                progress(len(seeds), attempt)
-    if len(seeds) < count:
-        raise RuntimeError(f"only {len(seeds)} of {attempt} expert replays of {task!r} on {robot.name} succeeded (wanted {count})")
-    return ArmDemos(robot.name, task, dt, observations, targets, seeds, attempt)
+            report(attempt)
+    return attempt
 
 
 def save_demos(demos: ArmDemos, path: str | Path) -> Path:
@@ -108,7 +157,7 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
     tensors = {"observations": torch.from_numpy(np.concatenate(demos.observations)),
                "targets": torch.from_numpy(np.concatenate(demos.targets)), "episode_ends": torch.from_numpy(ends)}
     meta = {"robot": demos.robot, "task": demos.task, "dt": demos.dt, "seeds": demos.seeds, "attempts": demos.attempts,
-            "features": demos.observations[0].shape[1] - demos.dof}
+            "features": demos.observations[0].shape[1] - demos.dof, "perturbed": demos.perturbed}
     return save_checkpoint(path, tensors, meta, DEMOS_KIND)
 
 
@@ -119,4 +168,5 @@ def load_demos(path: str | Path) -> ArmDemos:
     starts = np.concatenate([[0], ends[:-1]])
     obs, tgt = tensors["observations"].numpy(), tensors["targets"].numpy()
     return ArmDemos(meta["robot"], meta["task"], float(meta["dt"]), [obs[a:b] for a, b in zip(starts, ends)],
-                    [tgt[a:b] for a, b in zip(starts, ends)], list(meta["seeds"]), int(meta["attempts"]))
+                    [tgt[a:b] for a, b in zip(starts, ends)], list(meta["seeds"]), int(meta["attempts"]),
+                    int(meta.get("perturbed", 0)))
