@@ -53,6 +53,20 @@ def test_kinematics_match_mujoco_autograd_and_each_other(robot):
     assert robot.body_points(q.reshape(2, 3, -1)).shape == (2, 3, robot.num_points, 3)
 
 
+def test_mujoco_frames_are_reused_only_for_the_same_configuration(panda):
+    q = random_q(panda, 1, 3)
+    first = panda.frames(q)
+    assert panda.frames(q.clone())[1] is first[1]  # equal values: the kept answer
+    other = random_q(panda, 1, 4)
+    for frames, config in ((panda.frames(other), other), (panda.frames(q.float()), q.float())):
+        for got, want in zip(frames, panda.kinematics(config)):
+            assert got.dtype == config.dtype and torch.allclose(got.double(), want.double(), atol=1e-6)
+    q2 = q.clone()
+    panda.frames(q2)
+    q2 += 0.1  # the caller changes its tensor in place: the kept key is a copy
+    assert torch.allclose(panda.frames(q2)[1], panda.kinematics(q2)[1], atol=1e-10)
+
+
 def test_body_spheres_cover_every_moving_link_tightly(robot):
     links = set(robot.point_link.tolist())
     assert robot.num_points == 15 * len(links) and len(links) == robot.dof
