@@ -112,31 +112,25 @@ def generate_demos(robot: Robot, task: str, count: int = 50, seed: int = 0, dt: 
         raise ValueError(f"count must be >= 1, got {count}")
     if perturbed < 0 or not noise > 0.0:
         raise ValueError(f"perturbed must be >= 0 and noise > 0, got {perturbed} and {noise}")
-    observations, targets, seeds = [], [], []
-    total = count + perturbed
-
-    def report(attempts: int) -> None:
-        if progress:
-            progress(len(seeds), attempts)
-
-    clean = _kept_replays(robot, task, count, seed * SEED_STRIDE, max_attempts or 3 * count, dt, 0.0, observations, targets,
-                          seeds, report)
+    observations, targets, seeds, clean = _kept_replays(robot, task, count, seed * SEED_STRIDE, max_attempts or 3 * count, dt,
+                                                        0.0, progress)
     if len(seeds) < count:
         raise RuntimeError(f"only {len(seeds)} of {clean} expert replays of {task!r} on {robot.name} succeeded (wanted {count})")
-    noisy = _kept_replays(robot, task, perturbed, seed * SEED_STRIDE + PERTURBED_OFFSET, 8 * perturbed, dt, noise,
-                          observations, targets, seeds, lambda n: report(clean + n))
-    if len(seeds) < total:
-        raise RuntimeError(f"only {len(seeds) - count} of {noisy} perturbed expert replays of {task!r} on {robot.name} "
+    shifted = None if progress is None else (lambda kept, attempts: progress(count + kept, clean + attempts))
+    obs_p, targets_p, seeds_p, noisy = _kept_replays(robot, task, perturbed, seed * SEED_STRIDE + PERTURBED_OFFSET,
+                                                     8 * perturbed, dt, noise, shifted)
+    if len(seeds_p) < perturbed:
+        raise RuntimeError(f"only {len(seeds_p)} of {noisy} perturbed expert replays of {task!r} on {robot.name} "
                            f"succeeded (wanted {perturbed}; try a smaller noise than {noise} rad)")
-    return ArmDemos(robot.name, task, dt, observations, targets, seeds, clean + noisy, perturbed)
+    return ArmDemos(robot.name, task, dt, observations + obs_p, targets + targets_p, seeds + seeds_p, clean + noisy, perturbed)
 
 
 def _kept_replays(robot: Robot, task: str, count: int, first_seed: int, max_attempts: int, dt: float, noise: float,
-                  observations: list, targets: list, seeds: list, report: Callable[[int], None]) -> int:
-    """Replay the expert's plans from ``first_seed`` on (commands perturbed where ``noise`` > 0), appending the
-    successful ones until ``count`` are kept or ``max_attempts`` tried; returns the attempts."""
-    wanted, attempt = len(seeds) + count, 0
-    while len(seeds) < wanted and attempt < max_attempts:
+                  progress: Callable[[int, int], None] | None) -> tuple[list, list, list, int]:
+    """Replay the expert's plans from ``first_seed`` on (commands perturbed where ``noise`` > 0) until ``count``
+    succeed or ``max_attempts`` are tried: the kept observations, targets (the clean plans), seeds, and the attempts."""
+    observations, targets, seeds, attempt = [], [], [], 0
+    while len(seeds) < count and attempt < max_attempts:
         batch = range(attempt, min(attempt + count, max_attempts))
         instances, plans = expert_plans(robot, task, [first_seed + k for k in batch], dt)
         for instance, plan in zip(instances, plans):
@@ -144,12 +138,13 @@ def _kept_replays(robot: Robot, task: str, count: int, first_seed: int, max_atte
             commands = plan[1:] + command_noise(robot.dof, len(plan) - 1, instance.seed, noise, dt) if noise else plan[1:]
             replay = iter(commands)
             result = run_episode(robot, instance, [], lambda obs, q, replay=replay: next(replay), len(plan) - 1, dt, q0=plan[0])
-            if result.success and len(seeds) < wanted:
+            if result.success and len(seeds) < count:
                 observations.append(result.observations[:-1])
                 targets.append(plan[1:].copy())  # the clean plan: the way back from wherever the noise took the arm
                 seeds.append(instance.seed)
-            report(attempt)
-    return attempt
+            if progress:
+                progress(len(seeds), attempt)
+    return observations, targets, seeds, attempt
 
 
 def save_demos(demos: ArmDemos, path: str | Path) -> Path:

@@ -153,12 +153,12 @@ class StreamingFlowPolicy(nn.Module):
         step = stepper(c.integrator)
         dt = 1.0 / ((c.pred_horizon - 1) * c.steps_per_action)
 
-        def field(a: Tensor, t: float) -> Tensor:
-            v = self._velocity(a, t, features)
-            return v if handler is None else handler(a, v)
-
-        def nominal(a: Tensor, t: Tensor) -> Tensor:
+        def nominal(a: Tensor, t: Tensor | float) -> Tensor:
             return self._velocity(a, t, features)
+
+        def field(a: Tensor, t: float) -> Tensor:
+            v = nominal(a, t)
+            return v if handler is None else handler(a, v)
 
         shaper = NoShaping() if handler is None else handler
         a, t = start, 0.0
