@@ -10,6 +10,7 @@ from casf.cli import main
     (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "Nope"),
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
+    (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
 ])
 def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

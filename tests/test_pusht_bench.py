@@ -27,9 +27,31 @@ def test_windows_start_every_chunk_at_the_agent_position():
 
     data = load_pusht(DATA, episodes=[0, 1])
     w = pusht_windows(data, 2, 16)
-    assert w["obs"].shape == (sum(len(s) for s in data.states), 2, 5) and w["action"].shape[1:] == (16, 2)
+    assert w["obs"].shape == (sum(len(s) for s in data.states), 2, 6) and w["action"].shape[1:] == (16, 2)
     assert torch.equal(w["action"][:, 0], w["obs"][:, -1, :2])  # ξ(0) = the current agent position
     assert torch.equal(w["action"][0, 1:], data.actions[0][:15].float())
+
+
+def test_protocols_keep_their_own_episode_count_unless_told():
+    from casf.bench.pusht import pusht_protocol
+
+    assert (pusht_protocol("sfp").first_seed, pusht_protocol("sfp").episodes, pusht_protocol("sfp").max_steps) == (500, 100, 200)
+    assert (pusht_protocol("table1").first_seed, pusht_protocol("table1").episodes, pusht_protocol("table1").max_steps) == (100_000, 50, 300)
+    assert pusht_protocol("sfp", 7).episodes == 7 and pusht_protocol("sfp", 7).first_seed == 500
+    with pytest.raises(ValueError, match="unknown PushT protocol"):
+        pusht_protocol("dp")
+
+
+def test_state_features_are_continuous_where_the_angle_wraps():
+    from casf.bench.pusht import state_features
+
+    state = torch.tensor([[100.0, 200.0, 300.0, 400.0, 1e-3], [100.0, 200.0, 300.0, 400.0, 2 * torch.pi - 1e-3]], dtype=torch.float64)
+    features = state_features(state)
+    assert features.shape == (2, 6) and torch.equal(features[:, :4], state[:, :4])
+    assert (features[0] - features[1]).abs().max() < 3e-3  # raw θ differs by ≈ 2π for these two almost equal blocks
+    assert torch.allclose(features[:, 4] ** 2 + features[:, 5] ** 2, torch.ones(2, dtype=torch.float64))
+    with pytest.raises(ValueError, match="a PushT state has 5 values"):
+        state_features(state[:, :4])
 
 
 def test_training_resumes_and_respects_a_time_budget(tiny_policy, tmp_path):
@@ -37,7 +59,7 @@ def test_training_resumes_and_respects_a_time_budget(tiny_policy, tmp_path):
 
     policy, out = tiny_policy
     loaded = load_pusht_policy(out)
-    obs, start = torch.rand(2, 2, 5) * 400, torch.rand(2, 2) * 400
+    obs, start = torch.rand(2, 2, 6) * 400, torch.rand(2, 2) * 400
     assert torch.allclose(loaded.predict(obs, start), policy.predict(obs, start))
     train_pusht(DATA, tmp_path, pusht_config(hidden=64, depth=2, steps=100_000, batch_size=32), progress=False, time_budget=1.0)
     step = json.loads((tmp_path / "train_state.json").read_text())["step"]
@@ -65,7 +87,7 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     fields = pixel_fields(scenario)
     policy.reset()
     start = torch.tensor([[380.0 - 50.0 - 15.0 - 30.0, 380.0]])  # left of the circle, 30 px clear
-    obs = torch.cat([start, torch.tensor([[256.0, 300.0, 0.5]])], -1)
+    obs = torch.cat([start, torch.tensor([[256.0, 300.0, 0.5 ** 0.5, 0.5 ** 0.5]])], -1)
     actions = torch.stack([policy.act(obs, start, handler) for _ in range(16)])
     assert min(f(actions.double()).min().item() for f in fields) > 0.0
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
@@ -81,13 +103,22 @@ def test_image_encoder_runs_on_real_frames_and_round_trips(tmp_path):
     w = pusht_windows(data, 2, 16, "image")
     assert w["obs"].dtype == torch.int16 and w["obs"].shape[-1] == IMAGE_FEATURES
     assert torch.equal(w["obs"][5, -1, 2:].reshape(96, 96, 3), data.images[0][5].to(torch.int16))  # the frame, channels last
-    policy = StreamingFlowPolicy(pusht_config("image", hidden=32, depth=1))
+    state = data.states[0][5]  # the auxiliary target: the block pose of every history step, x, y in [−1, 1]
+    assert torch.allclose(w["aux"][5, -1].double(), torch.stack([state[2] / 256 - 1, state[3] / 256 - 1, state[4].cos(), state[4].sin()]))
+    assert w["aux"].shape == (w["obs"].shape[0], 2, 4) and w["aux"].abs().max() <= 1.0
+    policy = StreamingFlowPolicy(pusht_config("image", hidden=32, depth=1, aux_dim=4))
     lo = torch.cat([torch.tensor([12.0, 25.0]), torch.zeros(IMAGE_FEATURES - 2)])
     hi = torch.cat([torch.tensor([511.0, 511.0]), torch.full((IMAGE_FEATURES - 2,), 255.0)])
     policy.fit_normalizers(torch.stack([lo, hi]), torch.cat(data.actions).float())
-    loss = policy.loss({"obs": w["obs"][:8], "action": w["action"][:8]})
+    batch = {key: value[:8] for key, value in w.items()}
+    loss = policy.loss(batch)
     loss.backward()
     assert torch.isfinite(loss) and all(torch.isfinite(p.grad).all() for p in policy.parameters() if p.grad is not None)
+    assert policy.net.encoder.aux.weight.grad.abs().sum() > 0  # the head learns from the block pose
+    no_aux = policy.loss({"obs": batch["obs"], "action": batch["action"]} | {"aux": batch["aux"] + 10.0})
+    assert no_aux > loss + 50.0  # the auxiliary error is in the loss
+    with pytest.raises(ValueError, match="aux"):
+        policy.loss({"obs": batch["obs"], "action": batch["action"]})
     policy.eval()
     obs = w["obs"][:3].float()
     actions = policy.predict(obs, obs[:, -1, :2])

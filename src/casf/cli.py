@@ -114,26 +114,24 @@ def cmd_train_pusht(args) -> None:
 
 
 def cmd_bench_pusht(args) -> None:
-    from casf.bench.pusht import SFP_PROTOCOL, PushTProtocol, demo_final_coverage, format_table, load_pusht_policy, run_pusht
+    from casf.bench.pusht import demo_final_coverage, format_table, load_pusht_policy, pusht_protocol, run_pusht
     from casf.bench.report import write_report
     from casf.data.pusht import load_pusht
     from casf.envs.pusht import Scenario, crossing_fraction, default_scenario, load_scenario
     from casf.methods import parse_methods
 
+    protocol = pusht_protocol(args.protocol, args.episodes)  # a bad count fails before anything loads
     policy = load_pusht_policy(args.policy)
     data = load_pusht(_pusht_data(args))
     threshold = float(demo_final_coverage(data).min())
     print(f"success threshold: final coverage > {threshold:.4f} (the lowest final coverage of the {len(data)} demonstrations)")
     if args.protocol == "sfp":
-        protocol, scenario, name, methods = SFP_PROTOCOL, Scenario(), "none (SFP protocol)", ["none"]
+        scenario, name, methods = Scenario(), "none (SFP protocol)", ["none"]
     else:
-        protocol = PushTProtocol(episodes=args.episodes)
         name = args.scenario
         scenario = default_scenario(name) if not name.endswith(".json") else load_scenario(name)
         methods = parse_methods(args.methods)
         print(f"scenario {name}: {crossing_fraction(scenario, [s[:, :2] for s in data.states]):.3f} of the demonstrations cross it")
-    if args.episodes and args.protocol == "sfp":
-        protocol = PushTProtocol(first_seed=protocol.first_seed, episodes=args.episodes, max_steps=protocol.max_steps)
     rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs, margin_px=args.margin,
                                log=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_table(rows))
@@ -403,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_pusht.add_argument("--obs", choices=("state", "image"), default="state")
     train_pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR)")
     train_pusht.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
-    train_pusht.add_argument("--steps", type=int, help="training steps (default 60,000 state, 10,000 image)")
+    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000 state, 10,000 image)")
     train_pusht.add_argument("--hidden", type=int)
     train_pusht.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
     train_pusht.add_argument("--resume", action="store_true", help="continue from --out/train_state.safetensors")
@@ -417,7 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR): the success threshold")
     pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
                        help="table1: seeds 100000+, 300 steps, a scenario; sfp: no obstacle, seeds 500-599, 200 steps")
-    pusht.add_argument("--episodes", type=int, default=50)
+    pusht.add_argument("--episodes", type=int, help="episodes from the protocol's first seed (default: the protocol's, 50 for table1, 100 for sfp)")
     pusht.add_argument("--margin", type=float, default=0.0,
                        help="extra clearance (px) of the shaped commands, for the agent's PD lag behind them")
     pusht.add_argument("--methods", help="comma-separated (default: all)")

@@ -1,7 +1,7 @@
 """PushT with obstacles and workspace bounds: streaming flow policies, every handler, the paper's Table I.
 
 Data: the 206 Diffusion-Policy demonstrations. Observation per step: agent x, y, block x, y, θ
-(state) — history 2; actions: target agent positions (pixels). A chunk is the current agent
+(state, θ fed as cos θ, sin θ: :func:`state_features`) — history 2; actions: target agent positions (pixels). A chunk is the current agent
 position followed by the next 15 commanded positions, so the flow starts where the agent is
 (ξ(0) = a(0) at run time); 8 of them are executed, then the policy replans (receding horizon).
 
@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -35,13 +35,15 @@ from torch import Tensor
 from casf.bench.lasa import METHOD_PARAMS as LASA_RULE
 from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
-from casf.envs.pusht import PushTObstacleEnv, Scenario, pixel_fields
+from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields
 from casf.handler import ConstraintHandler
 from casf.methods import make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
 
 OBSERVATIONS = ("state", "image")
 IMAGE_FEATURES = 2 + 3 * 96 * 96  # per step: agent x, y, then the 96 × 96 × 3 frame (0–255)
+STATE_FEATURES = 6  # per step: agent x, y, block x, y, cos θ, sin θ (:func:`state_features`)
+RAW_STATE = 5  # per step: agent x, y, block x, y, θ — the observation of policies trained before the angle encoding
 # In normalised action units (the policy's [−1, 1] frame), converted to pixels by :func:`pixel_params`: the one
 # rule `casf bench lasa-sweep` chose on LASA's training demonstrations — never on PushT's test seeds.
 METHOD_PARAMS: dict[str, dict] = LASA_RULE
@@ -56,49 +58,90 @@ class PushTProtocol:
     episodes: int = 50
     max_steps: int = 300
 
+    def __post_init__(self):
+        for name in ("episodes", "max_steps"):
+            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
+                raise ValueError(f"PushT {name} must be a positive integer, got {getattr(self, name)!r}")
+
 
 SFP_PROTOCOL = PushTProtocol(first_seed=500, episodes=100, max_steps=200)
+PROTOCOLS = {"table1": PushTProtocol(), "sfp": SFP_PROTOCOL}
+
+
+def pusht_protocol(name: str, episodes: int | None = None) -> PushTProtocol:
+    """Table I's protocol (``"table1"``) or the SFP reference's (``"sfp"``), with ``episodes`` from its first seed if given."""
+    if name not in PROTOCOLS:
+        raise ValueError(f"unknown PushT protocol {name!r}; choose from {', '.join(PROTOCOLS)}")
+    return PROTOCOLS[name] if episodes is None else replace(PROTOCOLS[name], episodes=episodes)
 
 
 def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
     """The SFP for PushT: 2 observations, chunks of 16 positions, 8 executed.
 
-    ``obs="state"``: (agent xy, block xy, θ); ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of
-    :mod:`casf.policy.vision` in the encoder slot, random 84 × 84 crops. (``displaced_obs`` is off: on
-    LASA it made tracking and recovery worse.) 60,000 state steps (43 min on one thread) rather than
-    20,000: mean max reward 0.829 against 0.817 on 500 validation episodes (seeds 1000–1499, no obstacle).
+    ``obs="state"``: (agent xy, block xy, cos θ, sin θ), 20,000 steps (about 14 min on one thread). With
+    raw θ the same policy scored 0.817 (mean max reward, validation seeds 1000–1499, no obstacle) and a
+    60,000-step one 0.829; with (cos θ, sin θ) the 20,000-step policy scores 0.866.
+    ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of :mod:`casf.policy.vision` in the encoder
+    slot, random crops, and the block's pose as an auxiliary target of the image features
+    (:func:`block_pose_targets`; validation seeds 1000–1099: 0.637 against 0.548 without).
+    (``displaced_obs`` is off: on LASA it made tracking and recovery worse.)
     """
     if obs not in OBSERVATIONS:
         raise ValueError(f"obs must be one of {OBSERVATIONS}, got {obs!r}")
-    base = dict(obs_dim=5, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=60_000,
+    base = dict(obs_dim=STATE_FEATURES, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=20_000,
                 batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
     if obs == "image":
-        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=10_000)
+        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=10_000, aux_dim=4)
     return SFPConfig(**{**base, **overrides})
 
 
+def state_features(state: Tensor) -> Tensor:
+    """(…, 5) agent x, y, block x, y, θ → (…, 6) agent x, y, block x, y, cos θ, sin θ.
+
+    The block angle wraps at 2π (the environment reports θ mod 2π, as the demonstrations record it):
+    91 of the 206 demonstrations cross the wrap, where raw θ jumps between ≈ 2π and ≈ 0 for blocks
+    that barely turned — two ends of the normalised range for one pose. (cos θ, sin θ) is continuous.
+    """
+    if state.shape[-1] != RAW_STATE:
+        raise ValueError(f"a PushT state has {RAW_STATE} values (agent x, y, block x, y, θ), got shape {tuple(state.shape)}")
+    theta = state[..., 4:]
+    return torch.cat([state[..., :4], theta.cos(), theta.sin()], dim=-1)
+
+
 def step_observations(data: PushTData, obs: str) -> list[Tensor]:
-    """Per episode the observation of every step: states (T, 5) float32, or [agent xy, frame] (T, 27650) int16.
+    """Per episode the observation of every step: state features (T, 6) float32, or [agent xy, frame] (T, 27650) int16.
 
     Image observations stay integers (the agent's recorded positions are whole pixels; frames 0–255):
     2.8 GB for the whole set's windows instead of 5.7 GB as float32.
     """
     if obs == "state":
-        return [s.float() for s in data.states]
+        return [state_features(s.double()).float() for s in data.states]
     if data.images is None:
         raise ValueError("image observations need the frames: load_pusht(path, images=True)")
     return [torch.cat([s[:, :2].round(), f.reshape(len(f), -1).double()], dim=-1).to(torch.int16)
             for s, f in zip(data.states, data.images)]
 
 
+def block_pose_targets(states: Tensor) -> Tensor:
+    """(…, 5) states -> (…, 4) the block's pose as the image policy's auxiliary targets: x, y mapped from
+    the 512-px table to [−1, 1], cos θ, sin θ (what an image encoder must see to push the block)."""
+    pose = state_features(states)[..., 2:]
+    return torch.cat([pose[..., :2] / (TABLE_SIZE / 2) - 1.0, pose[..., 2:]], dim=-1)
+
+
 def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int, obs: str = "state") -> dict[str, Tensor]:
-    """Training windows: obs (N, T_o, O) (:func:`step_observations`), action (N, T_p, 2) = [agent position_i, a_i, …, a_{i+T_p−2}].
+    """Training windows: obs (N, T_o, O) (:func:`step_observations`), action (N, T_p, 2) = [agent position_i, a_i, …, a_{i+T_p−2}];
+    for images also aux (N, T_o, 4), the block pose of every history step (:func:`block_pose_targets`).
 
     The history repeats the first step before an episode's start; chunks repeat the last action after its end.
     """
     windows = make_windows(step_observations(data, obs), data.actions, obs_horizon, pred_horizon,
                            current=[states[:, :2] for states in data.states])
-    return {"obs": windows["obs"], "action": windows["action"].float()}
+    out = {"obs": windows["obs"], "action": windows["action"].float()}
+    if obs == "image":
+        targets = [block_pose_targets(s.double()).float() for s in data.states]
+        out["aux"] = make_windows(targets, data.actions, obs_horizon, pred_horizon)["obs"]
+    return out
 
 
 def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,
@@ -115,23 +158,24 @@ def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, re
         hi = torch.cat([positions.max(0).values, torch.full((IMAGE_FEATURES - 2,), 255.0)])
         policy.fit_normalizers(torch.stack([lo, hi]), torch.cat(data.actions).float())
     else:
-        policy.fit_normalizers(torch.cat(data.states).float(), torch.cat(data.actions).float())
+        policy.fit_normalizers(torch.cat(step_observations(data, obs)), torch.cat(data.actions).float())
     result = train_policy(policy, windows, out, resume=resume, progress=progress, time_budget=time_budget, save_every=save_every,
                           notes={"task": "pusht", "obs": obs, "data": str(data_path)})
     return result.policy
 
 
-def observation(env: PushTObstacleEnv, encoder: str) -> np.ndarray:
-    """The policy's observation of the environment now: the state, or [agent xy, the 96 × 96 frame].
+def observation(env: PushTObstacleEnv, config: SFPConfig) -> Tensor:
+    """The policy's observation of the environment now, (O,) float32: the state features, the raw state
+    (a policy of ``obs_dim`` :data:`RAW_STATE`), or [agent xy, the 96 × 96 frame].
 
     Frames are rendered without the obstacles, like the demonstrations the policy learned from: drawn in,
     they put the image policy out of distribution (measured: coverage 0.10 on prototype-flipped, the
     block never pushed); the constraints are the shaper's input, not the policy's — as for the state policy.
     """
-    state = env.state()
-    if encoder == "image":
-        return np.concatenate([state[:2], env.render(obstacles=False).reshape(-1)])
-    return state
+    state = torch.from_numpy(env.state())
+    if config.encoder == "image":
+        return torch.cat([state[:2], torch.from_numpy(env.render(obstacles=False).reshape(-1)).double()]).float()
+    return (state if config.obs_dim == RAW_STATE else state_features(state)).float()
 
 
 def demo_final_coverage(data: PushTData) -> np.ndarray:
@@ -190,8 +234,7 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     envs = [PushTObstacleEnv(scenario) for _ in seeds]
     for env, seed in zip(envs, seeds):
         env.reset(seed=int(seed))
-    encoder = policy.config.encoder
-    observe = lambda: torch.tensor(np.stack([observation(env, encoder) for env in envs]), dtype=torch.float32)  # noqa: E731
+    observe = lambda: torch.stack([observation(env, policy.config) for env in envs])  # noqa: E731
     states = observe()
     done = np.zeros(len(envs), dtype=bool)
     paths = [[env.state()[:2]] for env in envs]
@@ -293,6 +336,6 @@ def load_pusht_policy(path: str | Path) -> StreamingFlowPolicy:
     if not path.is_file():
         raise FileNotFoundError(f"PushT policy not found: {path} (train one with `casf train pusht`)")
     policy = load_policy(path)
-    if policy.config.obs_dim not in (5, IMAGE_FEATURES) or policy.config.action_dim != 2:
+    if policy.config.obs_dim not in (STATE_FEATURES, RAW_STATE, IMAGE_FEATURES) or policy.config.action_dim != 2:
         raise ValueError(f"{path} is not a PushT policy (obs_dim {policy.config.obs_dim}, action_dim {policy.config.action_dim})")
     return policy

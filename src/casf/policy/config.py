@@ -26,6 +26,12 @@ class SFPConfig:
     shifts them, in every history step, by the flow's own initial offset a(0) − ξ(0) = σ0 ε:
     the network sees itself displaced from the demonstration and learns the flow that returns
     (at rate k) — what a policy needs after a constraint has pushed it off its path.
+
+    ``aux_dim`` > 0 (image encoder only) adds an auxiliary head that regresses, from every history
+    step's image features, ``aux_dim`` quantities the demonstrations record but the policy never
+    observes at run time (PushT: the block's pose); the training batch then carries ``"aux"``
+    (B, T_o, aux_dim) and the loss adds ``aux_weight`` × their mean squared error. It shapes the
+    encoder only; inference is unchanged.
     """
 
     obs_dim: int
@@ -42,6 +48,8 @@ class SFPConfig:
     image_positions: int = 2
     image_size: int = 96
     image_crop: int = 84
+    aux_dim: int = 0
+    aux_weight: float = 1.0
     # network
     hidden: int = 256
     depth: int = 4
@@ -88,6 +96,12 @@ class SFPConfig:
         if self.encoder == "image" and self.obs_dim != self.image_positions + 3 * self.image_size**2:
             raise ValueError(f"SFPConfig.obs_dim must be image_positions + 3 * image_size**2 = "
                              f"{self.image_positions + 3 * self.image_size**2} for the image encoder, got {self.obs_dim}")
+        if not isinstance(self.aux_dim, int) or self.aux_dim < 0:
+            raise ValueError(f"SFPConfig.aux_dim must be a non-negative integer, got {self.aux_dim!r}")
+        if self.aux_dim and self.encoder != "image":
+            raise ValueError(f"SFPConfig.aux_dim needs the image encoder (auxiliary targets regress image features), got encoder {self.encoder!r}")
+        if not self.aux_weight >= 0:
+            raise ValueError(f"SFPConfig.aux_weight must be >= 0, got {self.aux_weight}")
         if self.integrator not in STEPPERS:
             raise ValueError(f"SFPConfig.integrator must be one of {sorted(STEPPERS)}, got {self.integrator!r}")
 

@@ -32,7 +32,8 @@ from casf.policy.vision import ImageEncoder
 def default_encoder(config: SFPConfig) -> nn.Module:
     """The encoder the config names: an MLP over state vectors, or the CNN of :mod:`casf.policy.vision`."""
     if config.encoder == "image":
-        return ImageEncoder(config.image_positions, config.image_size, config.image_crop, config.obs_horizon, config.hidden)
+        return ImageEncoder(config.image_positions, config.image_size, config.image_crop, config.obs_horizon, config.hidden,
+                            aux_dim=config.aux_dim)
     return StateEncoder(config.obs_dim, config.obs_horizon, config.hidden)
 
 
@@ -77,7 +78,9 @@ class StreamingFlowPolicy(nn.Module):
         ``batch["obs"]`` (B, T_o, O) and ``batch["action"]`` (B, T_p, D), unnormalised.
         t ~ U[0, 1), ε ~ N(0, I), a = ξ(t) + σ0 e^{−kt} ε, u = ξ̇(t) − k σ0 e^{−kt} ε,
         built here, batched on the batch's device. With ``config.displaced_obs`` the observed
-        actions are shifted by the same σ0 ε (in physical units), see :class:`SFPConfig`.
+        actions are shifted by the same σ0 ε (in physical units), see :class:`SFPConfig`. With
+        ``config.aux_dim`` the batch carries ``"aux"`` (B, T_o, aux_dim) and the loss adds
+        ``aux_weight`` · ‖head(image features) − aux‖² (mean).
         """
         obs, chunk = self._check_batch(batch)
         obs = obs.to(chunk.dtype)  # image observations may be stored as integers
@@ -89,11 +92,17 @@ class StreamingFlowPolicy(nn.Module):
         if self.config.displaced_obs:  # observe the displacement a(0) − ξ(0) the flow starts from
             shift = self.config.sigma0 * noise * self.action_normalizer.scale(chunk)  # (B, D), physical units
             obs = obs.index_add(-1, torch.tensor(self.config.displaced_obs, device=obs.device), shift.unsqueeze(1).expand(-1, obs.shape[1], -1))
-        return nn.functional.mse_loss(self.net(a, t, self.obs_normalizer.normalize(obs)), target)
+        obs_n = self.obs_normalizer.normalize(obs)
+        features, aux = self.net.encoder.encode(obs_n) if self.config.aux_dim else (self.net.encoder(obs_n), None)
+        loss = nn.functional.mse_loss(self.net.flow(a, t, features), target)
+        if aux is not None:
+            loss = loss + self.config.aux_weight * nn.functional.mse_loss(aux, batch["aux"].to(aux.dtype))
+        return loss
 
     def _check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor, Tensor]:
         c = self.config
-        for key, shape in (("obs", (c.obs_horizon, c.obs_dim)), ("action", (c.pred_horizon, c.action_dim))):
+        keys = (("obs", (c.obs_horizon, c.obs_dim)), ("action", (c.pred_horizon, c.action_dim)))
+        for key, shape in keys + ((("aux", (c.obs_horizon, c.aux_dim)),) if c.aux_dim else ()):
             if key not in batch:
                 raise ValueError(f"batch needs the key {key!r}, got keys {sorted(batch)}")
             if batch[key].ndim != 3 or tuple(batch[key].shape[1:]) != shape:

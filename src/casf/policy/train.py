@@ -94,7 +94,8 @@ def train_policy(
     time_budget: float | None = None,
     notes: dict | None = None,
 ) -> TrainResult:
-    """Train ``policy`` (normalisers already fitted) on windows data["obs"] (N, T_o, O), data["action"] (N, T_p, D).
+    """Train ``policy`` (normalisers already fitted) on windows data["obs"] (N, T_o, O), data["action"] (N, T_p, D)
+    and any further per-window keys its loss reads (``"aux"``, see :class:`SFPConfig`).
 
     With ``out``, writes ``out/policy.safetensors`` (+ .json; EMA weights) and
     ``out/train_state.safetensors`` (+ .json) at the end and every ``save_every`` steps;
@@ -108,10 +109,12 @@ def train_policy(
     if time_budget is not None and world > 1:
         raise ValueError("time_budget is for single-process training (ranks would stop at different steps)")
     device = next(policy.parameters()).device
-    obs, action = data["obs"].to(device), data["action"].to(device)
-    n = obs.shape[0]
-    if n == 0 or action.shape[0] != n:
-        raise ValueError(f"training data must hold the same non-zero number of windows, got {n} and {action.shape[0]}")
+    if "obs" not in data or "action" not in data:
+        raise ValueError(f"training data needs the keys 'obs' and 'action', got {sorted(data)}")
+    data = {key: value.to(device) for key, value in data.items()}
+    n = data["obs"].shape[0]
+    if n == 0 or any(value.shape[0] != n for value in data.values()):
+        raise ValueError(f"training data must hold the same non-zero number of windows, got {({k: v.shape[0] for k, v in data.items()})}")
     ema = copy.deepcopy(policy).requires_grad_(False)
     opt = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     start, losses = 0, []
@@ -138,7 +141,7 @@ def train_policy(
         noise.manual_seed((cfg.seed * 1_000_003 + rank) * 10_000_019 + step)
         for group in opt.param_groups:
             group["lr"] = cfg.lr * lr_factor(step, cfg.warmup_steps, cfg.steps)
-        loss = model({"obs": obs[index], "action": action[index]}, noise)
+        loss = model({key: value[index] for key, value in data.items()}, noise)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

@@ -7,7 +7,8 @@ the full-resolution network measured 0.87 s per training step of 64 samples here
 C/2 (C = 84 at full resolution: 42) while training, the centre crop at inference, four 3 × 3
 convolutions of 32 channels, a spatial soft-argmax (32 keypoints, as in Diffusion Policy's vision
 encoders, but trained here from scratch: no pretrained weights can be fetched), a linear layer;
-then the T_o steps' features and positions through a two-layer MLP to (B, hidden).
+then the T_o steps' features and positions through a two-layer MLP to (B, hidden). With ``aux_dim`` > 0 a
+linear head regresses auxiliary targets from each step's image features (:meth:`ImageEncoder.encode`).
 """
 
 from __future__ import annotations
@@ -44,9 +45,11 @@ class ImageEncoder(nn.Module):
         positions: P, the non-image features first in every step (the agent position).
         image_size: S; crop: C <= S.
         obs_horizon: T_o; hidden: the output width.
+        aux_dim: outputs of the auxiliary head (0: none).
     """
 
-    def __init__(self, positions: int, image_size: int, crop: int, obs_horizon: int, hidden: int, keypoints: int = 32):
+    def __init__(self, positions: int, image_size: int, crop: int, obs_horizon: int, hidden: int, keypoints: int = 32,
+                 aux_dim: int = 0):
         super().__init__()
         if not 8 <= crop <= image_size:
             raise ValueError(f"crop must be in [8, image_size = {image_size}], got {crop}")
@@ -58,8 +61,13 @@ class ImageEncoder(nn.Module):
         self.cnn = nn.Sequential(block(3, 32, 3, 2), block(32, 32, 3, 2), block(32, 32, 3, 1),
                                  nn.Conv2d(32, keypoints, 3, 1), SpatialSoftArgmax(), nn.Linear(2 * keypoints, 64))
         self.mix = nn.Sequential(nn.Linear(obs_horizon * (64 + positions), hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        self.aux = nn.Linear(64, aux_dim) if aux_dim else None
 
     def forward(self, obs: Tensor) -> Tensor:
+        return self.encode(obs)[0]
+
+    def encode(self, obs: Tensor) -> tuple[Tensor, Tensor | None]:
+        """(B, T_o, P + S·S·3) -> features (B, hidden) and the auxiliary head's (B, T_o, aux_dim) (None without one)."""
         b, steps, features = obs.shape
         s, p = self.image_size, self.positions
         if features != p + 3 * s * s:
@@ -72,4 +80,5 @@ class ImageEncoder(nn.Module):
             start = (images.shape[-1] - crop) // 2
             images = images[..., start:start + crop, start:start + crop]
         keys = self.cnn(images.contiguous()).view(b, steps, -1)
-        return self.mix(torch.cat([obs[..., :p], keys], dim=-1).flatten(1))
+        mixed = self.mix(torch.cat([obs[..., :p], keys], dim=-1).flatten(1))
+        return mixed, (self.aux(keys) if self.aux is not None else None)
