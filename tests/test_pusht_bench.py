@@ -83,13 +83,14 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     for r in rows:
         assert r["episodes"] == 3 and 0.0 <= r["coverage"] <= 1.0 and r["path_length"] >= 0.0
     # the barrier's commanded positions never enter the inflated obstacle (the shaped flow in pixels)
-    handler = pusht_handler("casf-barrier", scenario, policy).float()
+    handler = pusht_handler("casf-barrier", scenario, policy)  # float64, as the benchmark shapes
     fields = pixel_fields(scenario)
     policy.reset()
-    start = torch.tensor([[380.0 - 50.0 - 15.0 - 30.0, 380.0]])  # left of the circle, 30 px clear
-    obs = torch.cat([start, torch.tensor([[256.0, 300.0, 0.5 ** 0.5, 0.5 ** 0.5]])], -1)
+    start = torch.tensor([[380.0 - 50.0 - 15.0 - 30.0, 380.0]], dtype=torch.float64)  # left of the circle, 30 px clear
+    obs = torch.cat([start, torch.tensor([[256.0, 300.0, 0.5 ** 0.5, 0.5 ** 0.5]], dtype=torch.float64)], -1).float()
     actions = torch.stack([policy.act(obs, start, handler) for _ in range(16)])
-    assert min(f(actions.double()).min().item() for f in fields) > 0.0
+    assert actions.dtype == torch.float64 and min(f(actions).min().item() for f in fields) > 0.0
+    assert all(r["min_command_clearance"] >= 0.0 for r in rows if r["method"] in ("cbf", "casf-barrier", "casf-directional"))
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
 
 

@@ -229,6 +229,10 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     the physics), command_violations (steps whose *commanded* position is inside an inflated
     obstacle or outside the shrunk bounds) and min_command_clearance (px), steps, steps_to_success
     (None if never), agent path (T, 2) and, with ``frames``, the rendered 96 × 96 frames.
+
+    The commands are integrated and shaped in float64 from the agent's position (the network runs in
+    its own dtype): the barrier's guarantee is a float64 one — in float32 a clearance of a few hundred
+    pixels rounds to ~1e−4 px, and one circle-and-bounds command of 50 episodes came out 1.2e−4 px inside.
     """
     fields = pixel_fields(scenario)
     envs = [PushTObstacleEnv(scenario) for _ in seeds]
@@ -246,10 +250,10 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     policy.reset()
     with torch.no_grad():
         for step in range(max_steps):
-            action_t = policy.act(states, states[:, :2], handler)
+            action_t = policy.act(states, states[:, :2].double(), handler)
             action = action_t.numpy()
             if fields:
-                clear = torch.stack([f(action_t.double()) for f in fields]).amin(0).numpy()
+                clear = torch.stack([f(action_t) for f in fields]).amin(0).numpy()
                 command_violations += (clear < 0) & ~done
                 command_clearance = np.where(done, command_clearance, np.minimum(command_clearance, clear))
             for i, env in enumerate(envs):
@@ -304,7 +308,7 @@ def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: st
     rows, episodes = [], {}
     params = {**METHOD_PARAMS, **(params or {})}
     for method in methods:
-        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method], margin_px).float()
+        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method], margin_px)
         began = time.perf_counter()
         episodes[method] = rollout_episodes(policy, handler, scenario, seeds, protocol.max_steps, success_coverage)
         row = {"obs": obs, "scenario": scenario_name, "method": method, **summarise(episodes[method]),
