@@ -401,7 +401,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_pusht.add_argument("--obs", choices=("state", "image"), default="state")
     train_pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR)")
     train_pusht.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
-    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000 state, 10,000 image)")
+    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000 state, 25,000 image)")
     train_pusht.add_argument("--hidden", type=int)
     train_pusht.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
     train_pusht.add_argument("--resume", action="store_true", help="continue from --out/train_state.safetensors")

@@ -83,7 +83,8 @@ def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
     60,000-step one 0.829; with (cos θ, sin θ) the 20,000-step policy scores 0.866.
     ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of :mod:`casf.policy.vision` in the encoder
     slot, random crops, and the block's pose as an auxiliary target of the image features
-    (:func:`block_pose_targets`; validation seeds 1000–1099: 0.637 against 0.548 without).
+    (:func:`block_pose_targets`), 25,000 steps of 64 (70 min on one thread beside other jobs). Validation
+    seeds 1000–1099: 0.747; 0.637 at 10,000 steps, where the same network without the target scored 0.548.
     (``displaced_obs`` is off: on LASA it made tracking and recovery worse.)
     """
     if obs not in OBSERVATIONS:
@@ -91,7 +92,7 @@ def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
     base = dict(obs_dim=STATE_FEATURES, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=20_000,
                 batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
     if obs == "image":
-        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=10_000, aux_dim=4)
+        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=25_000, aux_dim=4)
     return SFPConfig(**{**base, **overrides})
 
 
