@@ -1,9 +1,10 @@
 """PushT with obstacles and workspace bounds: streaming flow policies, every handler, the paper's Table I.
 
 Data: the 206 Diffusion-Policy demonstrations. Observation per step: agent x, y, block x, y, θ
-(state, θ fed as cos θ, sin θ: :func:`state_features`) — history 2; actions: target agent positions (pixels). A chunk is the current agent
-position followed by the next 15 commanded positions, so the flow starts where the agent is
-(ξ(0) = a(0) at run time); 8 of them are executed, then the policy replans (receding horizon).
+(state; θ fed as cos θ, sin θ, :func:`state_features`) or agent x, y and the frame (image) — history 2;
+actions: target agent positions (pixels). A chunk is the current agent position followed by the next
+15 commanded positions, so the flow starts where the agent is (ξ(0) = a(0) at run time); 8 of them
+are executed, then the policy replans (receding horizon).
 
 Protocols (:class:`PushTProtocol`):
 - with obstacles (the paper's Table I): 50 episodes, seeds 100000–100049, 300 steps; success =
