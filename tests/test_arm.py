@@ -14,7 +14,7 @@ from casf.arm.policy import REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS, arm_co
 from casf.arm.scenarios import EE_CLEAR, place_obstacles
 from casf.arm.sim import ArmSim
 from casf.arm.tasks import TASKS
-from casf.bench.arm import episode_seeds, run_arm, save_trajectories
+from casf.bench.arm import episode_seeds, paired_comparisons, run_arm, save_trajectories
 from casf.cli import main
 from casf.robots import Robot
 from casf.robots.scene import MujocoScene
@@ -124,6 +124,15 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
         assert set(ROWS) <= set(row) and all(np.isfinite(row[k]) for k in ROWS[4:] if k != "deviation")
         assert row["step_ms_max"] >= row["step_ms"] > 0  # the worst control step beside the mean
     assert rows[1]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
+    for row in rows:  # 95 % intervals around the rates, per-episode values on the benchmark's seeds
+        assert row["success_ci95"][0] <= row["success_rate"] <= row["success_ci95"][1]
+        assert row["collision_ci95"][0] <= row["collision_rate"] <= row["collision_ci95"][1]
+        assert row["per_episode"]["seed"] == runs.seeds and row["per_episode"]["collision"] == [row["collision_rate"] == 1.0]
+    pairs = paired_comparisons(rows)
+    assert [(p["method"], p["against"]) for p in pairs] == [("casf-barrier", b) for b in ("reference", "none", "cbf")]
+    for p in pairs:
+        against = rows[0] if p["against"] == "reference" else next(r for r in rows[1:] if r["method"] == p["against"])
+        assert p["collision_difference"] == rows[2]["collision_rate"] - against["collision_rate"]
     save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
     data = np.load(tmp_path / "t.npz")
     assert data["casf-barrier/q"].shape[0] == 1 and data["casf-barrier/q"].shape[2] == 7

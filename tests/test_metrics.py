@@ -52,3 +52,35 @@ def test_violation_metrics():
     assert max_penetration_depth(d) == 0.2
     assert math.isclose(integrated_violation(d, dt=0.5), 0.125)
     assert max_penetration_depth(np.array([0.1, 0.2])) == 0.0 and integrated_violation(np.array([0.1]), 1.0) == 0.0
+
+
+def test_wilson_intervals_match_the_closed_form_values():
+    from casf.eval.stats import wilson_interval
+
+    assert wilson_interval(5, 10) == pytest.approx((0.2366, 0.7634), abs=1e-4)  # the textbook values
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(0, 10)[1] == pytest.approx(0.2775, abs=1e-4)  # not p ± z√(p(1−p)/n)
+    assert wilson_interval(10, 10)[1] == 1.0
+    lo, hi = wilson_interval(41, 50)
+    assert lo < 0.82 < hi and hi - lo == pytest.approx(0.2104, abs=2e-3)
+    for bad in ((3, 0), (-1, 5), (6, 5)):
+        with pytest.raises(ValueError, match="successes"):
+            wilson_interval(*bad)
+
+
+def test_paired_bootstrap_interval_of_a_success_difference():
+    from casf.eval.stats import paired_difference
+
+    same = [1, 0, 1, 1, 0]
+    assert paired_difference(same, same) == {"difference": 0.0, "lo": 0.0, "hi": 0.0}  # the pairs cancel exactly
+    assert paired_difference([1] * 8, [0] * 8) == {"difference": 1.0, "lo": 1.0, "hi": 1.0}
+    # 100 episodes: a alone succeeds in 20, b alone in 10: d = 0.1, normal approximation 0.1 ± 1.96 · 0.0539
+    a = [1] * 20 + [0] * 10 + [1] * 40 + [0] * 30
+    b = [0] * 20 + [1] * 10 + [1] * 40 + [0] * 30
+    r = paired_difference(a, b)
+    assert r["difference"] == pytest.approx(0.1)
+    assert r["lo"] == pytest.approx(0.1 - 1.96 * 0.0539, abs=0.015) and r["hi"] == pytest.approx(0.1 + 1.96 * 0.0539, abs=0.015)
+    assert paired_difference(a, b) == r  # seeded
+    with pytest.raises(ValueError, match="same non-zero length"):
+        paired_difference([1, 0], [1])
+    with pytest.raises(ValueError, match="finite"):
+        paired_difference([1.0, float("nan")], [0.0, 0.0])

@@ -72,7 +72,7 @@ def test_training_resumes_and_respects_a_time_budget(tiny_policy, tmp_path):
 
 
 def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(tiny_policy):
-    from casf.bench.pusht import PushTProtocol, pusht_handler, run_pusht
+    from casf.bench.pusht import PushTProtocol, format_paired, paired_comparisons, pusht_handler, run_pusht
     from casf.envs.pusht import default_scenario, pixel_fields
     from casf.methods import METHODS
 
@@ -92,6 +92,22 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     assert actions.dtype == torch.float64 and min(f(actions).min().item() for f in fields) > 0.0
     assert all(r["min_command_clearance"] >= 0.0 for r in rows if r["method"] in ("cbf", "casf-barrier", "casf-directional"))
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
+    # intervals and per-episode values in every row; every CASF variant against every baseline, on the same seeds
+    for r in rows:
+        lo, hi = r["success_ci95"]
+        assert 0.0 <= lo <= r["success_rate"] <= hi <= 1.0
+        assert r["per_episode"]["success"] == [e["success"] for e in episodes[r["method"]]]
+    pairs = paired_comparisons(rows)
+    assert {(p["method"], p["against"]) for p in pairs} == {(m, b) for m in ("casf", "casf-barrier", "casf-directional")
+                                                            for b in ("none", "projection", "cbf")}
+    for p in pairs:
+        a, b = (np.mean([e["success"] for e in episodes[k]]) for k in (p["method"], p["against"]))
+        assert p["success_difference"] == pytest.approx(a - b)
+        assert p["success_difference_ci95"][0] <= p["success_difference"] <= p["success_difference_ci95"][1]
+    assert "casf-barrier − cbf" in format_paired(pairs)
+    shuffled = [{**r, "per_episode": {k: v[::-1] for k, v in r["per_episode"].items()}} if r["method"] == "cbf" else r for r in rows]
+    with pytest.raises(ValueError, match="different seeds"):
+        paired_comparisons(shuffled)
 
 
 def test_image_encoder_runs_on_real_frames_and_round_trips(tmp_path):

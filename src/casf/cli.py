@@ -114,7 +114,15 @@ def cmd_train_pusht(args) -> None:
 
 
 def cmd_bench_pusht(args) -> None:
-    from casf.bench.pusht import demo_final_coverage, format_table, load_pusht_policy, pusht_protocol, run_pusht
+    from casf.bench.pusht import (
+        demo_final_coverage,
+        format_paired,
+        format_table,
+        load_pusht_policy,
+        paired_comparisons,
+        pusht_protocol,
+        run_pusht,
+    )
     from casf.bench.report import write_report
     from casf.data.pusht import load_pusht
     from casf.envs.pusht import Scenario, crossing_fraction, default_scenario, load_scenario
@@ -135,8 +143,11 @@ def cmd_bench_pusht(args) -> None:
     rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs, margin_px=args.margin,
                                log=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_table(rows))
+    paired = paired_comparisons(rows)
+    if paired:
+        print(format_paired(paired))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=protocol.first_seed, task='pusht', scenario=scenario.to_dict(), success_coverage=threshold)}")
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=protocol.first_seed, task='pusht', scenario=scenario.to_dict(), success_coverage=threshold, paired=paired)}")
     if args.plots:
         from casf.plots.pusht_figure import plot_pusht_rollouts
 

@@ -70,7 +70,7 @@ def cmd_bench_arm(args) -> None:
     if args.plots or args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
     from casf.arm.policy import load_arm_policy
-    from casf.bench.arm import format_table, run_arm, save_trajectories
+    from casf.bench.arm import format_paired, format_table, paired_comparisons, run_arm, save_trajectories
     from casf.bench.report import write_report
     from casf.methods import ROBOT_METHODS
 
@@ -85,8 +85,11 @@ def cmd_bench_arm(args) -> None:
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
                          log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress)
     print(format_table(rows))
+    paired = paired_comparisons(rows)
+    if paired:
+        print(format_paired(paired))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task='arm', seeds=runs.seeds)}")
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task='arm', seeds=runs.seeds, paired=paired)}")
     if args.trajectories:
         save_trajectories(args.trajectories, robot, task, args.scenario, runs)
         print(f"wrote {args.trajectories}")

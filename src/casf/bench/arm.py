@@ -25,6 +25,7 @@ from casf.arm.handlers import arm_handler, method_params
 from casf.arm.scenarios import place_obstacles
 from casf.arm.tasks import expert_path, sample_task
 from casf.bench.lasa import clearance_function
+from casf.eval import stats
 from casf.eval.metrics import masked_frechet
 from casf.methods import ROBOT_METHODS
 from casf.policy import StreamingFlowPolicy
@@ -109,13 +110,24 @@ def episode_metrics(result: EpisodeResult, reference: EpisodeResult, obstacles: 
     }
 
 
-def summarise(rows: list[dict]) -> dict:
-    """The benchmark's columns over episodes."""
+PAIRED_KEYS = ("success", "collision")
+# What the CASF variants are compared with, episode by episode: the unobstructed run of the same seed
+# (the success target is relative to it), the unshaped policy, the end-effector filter and the baselines.
+BASELINES = ("reference", "none", "ee-casf", "projection", "cbf")
+
+
+def summarise(rows: list[dict], seeds: Sequence[int]) -> dict:
+    """The benchmark's columns over episodes, the success and collision rates' 95 % Wilson intervals, and
+    the per-episode success and collision (``per_episode``: lists over the seeds, for paired comparisons)."""
     def mean(key):
         values = [r[key] for r in rows if np.isfinite(r[key])]
         return float(np.mean(values)) if values else float("nan")
 
+    count = lambda key: sum(bool(r[key]) for r in rows)
     return {"episodes": len(rows), "collision_rate": mean("collision"),
+            "collision_ci95": list(stats.wilson_interval(count("collision"), len(rows))),
+            "success_ci95": list(stats.wilson_interval(count("success"), len(rows))),
+            "per_episode": {"seed": list(seeds), **{key: [bool(r[key]) for r in rows] for key in PAIRED_KEYS}},
             "max_penetration": float(max(0.0, -min(r["min_clearance"] for r in rows))),
             "min_clearance": float(min(r["min_clearance"] for r in rows)), "success_rate": mean("success"),
             "path_length": mean("path_length"), "deviation": mean("deviation"), "joint_rms": mean("joint_rms"),
@@ -132,7 +144,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
-    free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference])
+    free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference], seeds)
     rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0}]
     log(f"unobstructed reference: success {free['success_rate']:.2f} over {len(seeds)} episodes")
     results = {}
@@ -140,7 +152,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
         began = time.perf_counter()
         results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress)
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
-        row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode),
+        row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds),
                "margin": margin if method != "none" else 0.0,
                "params": method_params(task, method), "seconds": time.perf_counter() - began}
         rows.append(row)
@@ -148,6 +160,18 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
             f"step {row['step_ms']:.1f} ms (worst {row['step_ms_max']:.0f} ms; {row['seconds']:.0f} s)")
     return rows, ArmEpisodes(seeds, obstacles, results, reference)
+
+
+def paired_comparisons(rows: list[dict]) -> list[dict]:
+    """Every CASF variant against the unobstructed reference and every baseline that ran, on the same seeds:
+    the paired difference in success and in collision with 95 % bootstrap intervals (:mod:`casf.eval.stats`)."""
+    per_episode = {("reference" if r["scenario"] == "free (reference)" else r["method"]): r["per_episode"] for r in rows}
+    methods = [m for m in per_episode if m.startswith("casf")]
+    return stats.paired_comparisons(per_episode, methods, BASELINES, PAIRED_KEYS)
+
+
+def format_paired(pairs: list[dict]) -> str:
+    return stats.format_paired(pairs, PAIRED_KEYS)
 
 
 def format_table(rows: list[dict]) -> str:

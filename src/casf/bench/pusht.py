@@ -12,7 +12,9 @@ Protocols (:class:`PushTProtocol`):
   definition, measured from the data with the environment's coverage); beside it the
   Diffusion-Policy score (mean of the per-episode max reward), the coverage at the last step,
   the agent's path length, obstacle contacts (control steps per episode touching an obstacle or
-  outside the bounds, from pymunk's collision callbacks) and steps to success;
+  outside the bounds, from pymunk's collision callbacks) and steps to success; each success rate with
+  its 95 % Wilson interval, and every CASF variant against each baseline on the same seeds (the
+  paired difference in success and coverage with a bootstrap interval, :func:`paired_comparisons`);
 - without obstacles, the SFP reference's: seeds 500–599, 200 steps, average score.
 
 Handlers act in pixels (the policy's physical action units) on the scenario's fields for the
@@ -37,6 +39,7 @@ from casf.bench.lasa import METHOD_PARAMS as LASA_RULE
 from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
 from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields
+from casf.eval import stats
 from casf.handler import ConstraintHandler
 from casf.methods import make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
@@ -286,11 +289,19 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     return out
 
 
+PER_EPISODE = ("seed", "success", "coverage", "max_reward", "path_length", "obstacle_contacts", "command_violations")
+BASELINES = ("none", "projection", "cbf")  # what the CASF variants are compared with, episode by episode
+PAIRED_KEYS = ("success", "coverage")
+
+
 def summarise(episodes: list[dict]) -> dict:
-    """Table I's columns from per-episode results."""
+    """Table I's columns from per-episode results, the success rate's 95 % Wilson interval, and the
+    per-episode values (``per_episode``: lists over the seeds, for paired comparisons)."""
     reached = [e["steps_to_success"] for e in episodes if e["steps_to_success"] is not None]
+    successes = sum(bool(e["success"]) for e in episodes)
     return {
         "success_rate": float(np.mean([e["success"] for e in episodes])),
+        "success_ci95": list(stats.wilson_interval(successes, len(episodes))),
         "coverage": float(np.mean([e["coverage"] for e in episodes])),
         "dp_score": float(np.mean([e["max_reward"] for e in episodes])),
         "path_length": float(np.mean([e["path_length"] for e in episodes])),
@@ -299,7 +310,19 @@ def summarise(episodes: list[dict]) -> dict:
         "min_command_clearance": float(min(e["min_command_clearance"] for e in episodes)),
         "steps_to_success": float(np.mean(reached)) if reached else None,
         "episodes": len(episodes),
+        "per_episode": {key: [e[key] for e in episodes] for key in PER_EPISODE},
     }
+
+
+def paired_comparisons(rows: list[dict]) -> list[dict]:
+    """Every CASF variant against every baseline that ran, episode by episode on the same seeds: the paired
+    difference in success and in final coverage with 95 % bootstrap intervals (:mod:`casf.eval.stats`)."""
+    methods = [r["method"] for r in rows if r["method"].startswith("casf")]
+    return stats.paired_comparisons({r["method"]: r["per_episode"] for r in rows}, methods, BASELINES, PAIRED_KEYS)
+
+
+def format_paired(pairs: list[dict]) -> str:
+    return stats.format_paired(pairs, PAIRED_KEYS)
 
 
 def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: str, methods: Sequence[str], protocol: PushTProtocol,
@@ -323,13 +346,14 @@ def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: st
 
 
 def format_table(rows: list[dict]) -> str:
-    """Table I's layout: a row per method; success rate, coverage, DP score, path length, contacts."""
+    """Table I's layout: a row per method; success rate (with its 95 % interval), coverage, DP score, path length, contacts."""
     lines = ["| scenario | method | success rate | goal coverage | DP score | path length (px) | obstacle contacts (agent) | "
              "command violations | min command clearance (px) | steps to success |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         reach = "—" if r["steps_to_success"] is None else f"{r['steps_to_success']:.0f}"
-        lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} | {r['coverage']:.3f} | {r['dp_score']:.3f} | "
+        lo, hi = r["success_ci95"]
+        lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} [{lo:.2f}, {hi:.2f}] | {r['coverage']:.3f} | {r['dp_score']:.3f} | "
                      f"{r['path_length']:.0f} | {r['obstacle_contacts']:.2f} | {r['command_violations']:.2f} | "
                      f"{r['min_command_clearance']:.1f} | {reach} |")
     return "\n".join(lines)
