@@ -26,7 +26,7 @@ from casf.policy import SFPConfig
 
 def candidates() -> dict[str, list[dict]]:
     """The grid per method."""
-    barrier = [{"kappa": k, "alpha": a, "beta": b} for k, a, b in itertools.product((10.0, 20.0, 50.0), (0.05, 0.1, 0.2), (0.0, -0.5, -0.8))]
+    barrier = [{"kappa": k, "alpha": a, "beta": b} for k, a, b in itertools.product((10.0, 20.0, 50.0), (0.05, 0.1, 0.2), (0.0, -0.3, -0.5, -0.8))]
     return {
         "cbf": [{"gamma": g} for g in (1.0, 2.0, 5.0, 10.0, 20.0)],
         "casf": [{"kappa": k, "alpha": a, "beta": 0.0} for k, a in itertools.product((10.0, 20.0, 50.0), (5.0, 20.0))],
