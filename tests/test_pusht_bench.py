@@ -72,8 +72,9 @@ def test_training_resumes_and_respects_a_time_budget(tiny_policy, tmp_path):
 
 
 def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(tiny_policy):
-    from casf.bench.pusht import PushTProtocol, format_paired, paired_comparisons, pusht_handler, run_pusht
+    from casf.bench.pusht import PushTProtocol, paired_comparisons, pusht_handler, run_pusht
     from casf.envs.pusht import default_scenario, pixel_fields
+    from casf.eval.stats import format_paired
     from casf.methods import METHODS
 
     policy, _ = tiny_policy

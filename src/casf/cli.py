@@ -116,7 +116,6 @@ def cmd_train_pusht(args) -> None:
 def cmd_bench_pusht(args) -> None:
     from casf.bench.pusht import (
         demo_final_coverage,
-        format_paired,
         format_table,
         load_pusht_policy,
         paired_comparisons,
@@ -126,6 +125,7 @@ def cmd_bench_pusht(args) -> None:
     from casf.bench.report import write_report
     from casf.data.pusht import load_pusht
     from casf.envs.pusht import Scenario, crossing_fraction, default_scenario, load_scenario
+    from casf.eval.stats import format_paired
     from casf.methods import parse_methods
 
     protocol = pusht_protocol(args.protocol, args.episodes)  # a bad count fails before anything loads

@@ -70,8 +70,9 @@ def cmd_bench_arm(args) -> None:
     if args.plots or args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
     from casf.arm.policy import load_arm_policy
-    from casf.bench.arm import format_paired, format_table, paired_comparisons, run_arm, save_trajectories
+    from casf.bench.arm import format_table, paired_comparisons, run_arm, save_trajectories
     from casf.bench.report import write_report
+    from casf.eval.stats import format_paired
     from casf.methods import ROBOT_METHODS
 
     robot, task = _robot(args.robot), _task(args.task)

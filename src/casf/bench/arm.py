@@ -123,11 +123,11 @@ def summarise(rows: list[dict], seeds: Sequence[int]) -> dict:
         values = [r[key] for r in rows if np.isfinite(r[key])]
         return float(np.mean(values)) if values else float("nan")
 
-    count = lambda key: sum(bool(r[key]) for r in rows)
+    flags = {key: [bool(r[key]) for r in rows] for key in PAIRED_KEYS}
     return {"episodes": len(rows), "collision_rate": mean("collision"),
-            "collision_ci95": list(stats.wilson_interval(count("collision"), len(rows))),
-            "success_ci95": list(stats.wilson_interval(count("success"), len(rows))),
-            "per_episode": {"seed": list(seeds), **{key: [bool(r[key]) for r in rows] for key in PAIRED_KEYS}},
+            "collision_ci95": list(stats.wilson_interval(sum(flags["collision"]), len(rows))),
+            "success_ci95": list(stats.wilson_interval(sum(flags["success"]), len(rows))),
+            "per_episode": {"seed": list(seeds), **flags},
             "max_penetration": float(max(0.0, -min(r["min_clearance"] for r in rows))),
             "min_clearance": float(min(r["min_clearance"] for r in rows)), "success_rate": mean("success"),
             "path_length": mean("path_length"), "deviation": mean("deviation"), "joint_rms": mean("joint_rms"),
@@ -168,10 +168,6 @@ def paired_comparisons(rows: list[dict]) -> list[dict]:
     per_episode = {("reference" if r["scenario"] == "free (reference)" else r["method"]): r["per_episode"] for r in rows}
     methods = [m for m in per_episode if m.startswith("casf")]
     return stats.paired_comparisons(per_episode, methods, BASELINES, PAIRED_KEYS)
-
-
-def format_paired(pairs: list[dict]) -> str:
-    return stats.format_paired(pairs, PAIRED_KEYS)
 
 
 def format_table(rows: list[dict]) -> str:

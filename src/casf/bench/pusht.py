@@ -321,10 +321,6 @@ def paired_comparisons(rows: list[dict]) -> list[dict]:
     return stats.paired_comparisons({r["method"]: r["per_episode"] for r in rows}, methods, BASELINES, PAIRED_KEYS)
 
 
-def format_paired(pairs: list[dict]) -> str:
-    return stats.format_paired(pairs, PAIRED_KEYS)
-
-
 def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: str, methods: Sequence[str], protocol: PushTProtocol,
               success_coverage: float, params: dict[str, dict] | None = None, obs: str = "state", margin_px: float = 0.0,
               log: Callable[[str], None] = print) -> tuple[list[dict], dict[str, list[dict]]]:

@@ -6,6 +6,10 @@ rates' own intervals suggest (the episodes both solve, or both fail, cancel); it
 is a percentile bootstrap over episodes (seeded: the same numbers on every run).
 
     Wilson:   (p̂ + z²/2n ± z √(p̂(1 − p̂)/n + z²/4n²)) / (1 + z²/n)
+
+Both are a few lines of NumPy rather than SciPy's ``binomtest(...).proportion_ci("wilson")`` and
+``bootstrap(..., method="percentile")`` (the same estimators): SciPy is not a dependency of the core
+package or of the PushT benchmark, whose JSON reports these intervals.
 """
 
 from __future__ import annotations
@@ -72,10 +76,11 @@ def paired_comparisons(per_episode: Mapping[str, Mapping[str, Sequence]], method
     return out
 
 
-def format_paired(pairs: Sequence[dict], keys: Sequence[str]) -> str:
-    """One line per comparison: each key's mean paired difference and its 95 % interval."""
+def format_paired(pairs: Sequence[dict]) -> str:
+    """One line per comparison of :func:`paired_comparisons`: each key's mean paired difference and its 95 % interval."""
     lines = ["paired on the same seeds (method − baseline, mean and 95 % bootstrap interval):"]
     for p in pairs:
+        keys = [k.removesuffix("_difference") for k in p if k.endswith("_difference")]
         cells = "   ".join(f"{k} {p[f'{k}_difference']:+.3f} [{p[f'{k}_difference_ci95'][0]:+.3f}, {p[f'{k}_difference_ci95'][1]:+.3f}]"
                            for k in keys)
         lines.append(f"  {p['method']:>17} − {p['against']:<16} {cells}")
