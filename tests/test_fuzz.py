@@ -214,6 +214,7 @@ def robot_handlers():
     fields = [Sphere(elbow.tolist(), 0.08), Box([0.5, 0.0, 0.3], [0.05, 0.05, 0.05])]
     handlers = {name: make_handler(name, fields, robot=robot) for name in ROBOT_METHODS}
     handlers["casf-directional, escape"] = make_handler("casf-directional", fields, robot=robot, escape=6.0)
+    handlers["casf-barrier, escape, tracking"] = make_handler("casf-barrier", fields, robot=robot, escape=6.0, track=1.0)
     return robot, handlers
 
 

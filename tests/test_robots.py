@@ -162,8 +162,9 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     ee_clearance = (panda.ee_point(q) - target).norm(dim=-1) - 0.06
     assert len(q) > 100 and ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees it
     results = {}
-    for name, params in (("none", {}), ("ee-casf", {}), ("casf-barrier", {}), ("escape", {"escape": 6.0})):
-        shaper = make_handler("casf-barrier" if name == "escape" else name, scene_fields(specs), robot=panda, **params)
+    variants = {"escape": {"escape": 6.0}, "tracking": {"escape": 6.0, "track": 1.0}}
+    for name, params in (("none", {}), ("ee-casf", {}), ("casf-barrier", {}), *variants.items()):
+        shaper = make_handler("casf-barrier" if name in variants else name, scene_fields(specs), robot=panda, **params)
         lowest = np.full(len(q), np.inf)
         for q_t, _ in push_elbow(panda, shaper, q.clone(), link, target, 80):
             lowest = np.minimum(lowest, scene.clearance(q_t.numpy()))
@@ -172,6 +173,7 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["ee-casf"] < 0).mean() > 0.9  # the end-effector-only filter does not see it
     assert (results["casf-barrier"] > 0).all(), results["casf-barrier"].min()
     assert (results["escape"] > 0).all(), results["escape"].min()  # the null-space escape keeps the guarantee
+    assert (results["tracking"] > 0).all(), results["tracking"].min()  # and so does the hand tracking
 
 
 def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_does_not_approach(panda):
@@ -196,6 +198,51 @@ def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_d
     nearest = d.argmin()
     normal = (x[0, sel][nearest] - target) / d[nearest]
     assert float(normal @ (jac[0, sel][nearest] @ u_escape[0])) > -1e-4  # the blocked point does not approach
+
+
+def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_blocked_point_still_does_not_approach(panda):
+    """At a stalled elbow, a policy velocity that moves the hand: the escape alone loses most of the hand's velocity;
+    tracking (τ = 1) gives part of it back through the other joints, and the blocked point still does not approach."""
+    specs, link = elbow_scene(panda)
+    target = torch.tensor(specs[0]["center"], dtype=F64)
+    fields = scene_fields(specs)
+    q = panda.home[None] + 0.0
+    sel = panda.point_link == link
+    plain = make_handler("casf-directional", fields, robot=panda)
+    for _ in range(60):  # walk the elbow up to the obstacle
+        x, jac = panda.points_and_jacobians(q)
+        push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
+        q, _ = plain.euler_step(q, push / push.norm(), 0.02)
+    v = push / push.norm()
+    _, jac_ee = panda.ee_point_and_jacobian(q)
+    hand = jac_ee[0] @ v[0]
+    assert hand.norm() > 0.1  # the push moves the hand too
+    lost = {}
+    for tau in (0.0, 1.0):
+        for name in ("casf-barrier", "casf-directional"):
+            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(q, v)
+            lost[name, tau] = float((jac_ee[0] @ u[0] - hand).norm() / hand.norm())
+            x, jac = panda.points_and_jacobians(q)
+            d = (x[0, sel] - target).norm(dim=-1)
+            nearest = d.argmin()
+            normal = (x[0, sel][nearest] - target) / d[nearest]
+            assert float(normal @ (jac[0, sel][nearest] @ u[0])) > -1e-4, (name, tau)  # the blocked point does not approach
+    for name in ("casf-barrier", "casf-directional"):
+        # here ‖e‖ <= ‖v‖ binds (the push drives the elbow straight in): 0.82 of the hand's velocity lost → 0.62
+        assert lost[name, 0.0] > 0.7 and lost[name, 1.0] < lost[name, 0.0] - 0.15, lost
+
+
+def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_arguments(robot):
+    q = random_q(robot, 16, 5)
+    v = torch.randn(16, robot.dof, generator=torch.Generator().manual_seed(6), dtype=F64)
+    far = [Sphere([25.0, 25.0, 25.0], 0.1)]
+    for track in (0.0, 0.5, 1.0):
+        assert torch.allclose(PullbackCASF(robot, far, limits=False, escape=6.0, track=track)(q, v), v, atol=1e-12)
+    for bad in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="track must be in"):
+            PullbackCASF(robot, far, track=bad)
+    with pytest.raises(ValueError, match="not with points='ee'"):
+        PullbackCASF(robot, far, points="ee", track=1.0)
 
 
 def test_joint_limits_are_never_crossed(panda):

@@ -17,19 +17,25 @@ from casf.robots.scene import scene_fields
 #   α0 = 0.005, γ = 6: pillar 12 / 13, hammer 19 / –, saw – / 13
 # (surface points with their covering radius, barrier, pillar, 16 episodes: 0 at γ = 0, 7 at 6, 1 at 12.)
 # The UR5e runs the Panda's choice per task (not tuned). The paper's schedule runs as the paper has it.
+# Hand tracking (PullbackCASF's ``track``), chosen the same way (policies retrained, seeds 200,000+, 24 episodes,
+# barrier / directional successes, τ = 0 → 1; the unobstructed policy's in brackets):
+#   Panda: hammer 18 / 9 → 23 / 24 (24), saw 9 / 12 → 6 / 23 (23), shelf 5 / 6 → 8 / 9 (24), pillar 18 / 21 → 16 / 16
+#   (22; τ = 0.25: 18 / 19, 0.5: 17 / 18): on the pillar the goal is reached only when the hand leaves the demonstrated path.
+#   UR5e: hammer 1 / 1 → 0 / 1 (24), pillar 0 / 0 → 0 / 0 (23): no gain (its body obstacles need another hand path), so off.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
+TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
 ESCAPE = 6.0
 
 
-def method_params(task: str, method: str) -> dict:
-    """The parameters ``method`` runs with on ``task`` (beyond make_handler's defaults), as chosen above."""
+def method_params(robot: str, task: str, method: str) -> dict:
+    """The parameters ``method`` runs with on ``robot``'s ``task`` (beyond make_handler's defaults), as chosen above."""
     if method not in ("casf-barrier", "casf-directional"):
         return {}
-    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task]}
+    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task], "track": TRACK.get(robot, {}).get(task, 0.0)}
 
 
 def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float) -> ConstraintHandler | None:
     """The handler ``method`` over the scene's obstacle specs, with the task's parameters (None for ``"none"``)."""
     if method == "none":
         return None
-    return make_handler(method, scene_fields(obstacles), robot=robot, margin=margin, **method_params(task, method))
+    return make_handler(method, scene_fields(obstacles), robot=robot, margin=margin, **method_params(robot.name, task, method))

@@ -38,6 +38,19 @@ the Panda pillar task with an obstacle across the elbow (seeds 200,000+, coverin
 task successes 3/24 without it, 17/24 (barrier and directional) with γ = 6, no collisions by MuJoCo.
 (Added after M⁻¹ instead, the push ran into other rows unbraked and the Euler steps collapsed:
 147 sub-steps per control step.)
+
+Hand tracking (``track`` = τ ∈ [0, 1], beyond the paper). What M⁻¹ (and the escape) take away from
+the end-effector's velocity, r = τ J_ee (v − M⁻¹ v'), v' the nominal so far, is given back through
+the joints the metric leaves free: with A = J_ee M⁻¹ (3 × Q),
+
+    e = Aᵀ (A Aᵀ + λ² I)⁻¹ r,   ‖e‖ <= ‖v‖,   q̇ = M⁻¹ (v' + e),
+
+so J_ee q̇ = J_ee M⁻¹ v' + A Aᵀ (A Aᵀ + λ² I)⁻¹ r ≈ J_ee v where the redundancy allows it (damped
+least squares, λ = ``ESCAPE_DAMPING``). Like the escape it only changes the nominal, so every
+guarantee above holds (tested against MuJoCo). Measured (Panda, body scenarios, seeds 200,000+,
+24 episodes, barrier / directional successes): hammer 18 / 9 → 23 / 24, saw 9 / 12 → 6 / 23,
+shelf 5 / 6 → 8 / 9, but pillar 18 / 21 → 16 / 16: there the arm reaches the goal only if its
+hand leaves the demonstrated path (see :data:`casf.arm.handlers.TRACK`).
 """
 
 from __future__ import annotations
@@ -52,7 +65,7 @@ from casf.robots.robot import Robot
 from casf.shaping.casf import CASF, DEFAULTS
 
 PULLBACKS = ("normal", "full")
-ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse
+ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse (escape and tracking)
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
 
 
@@ -75,12 +88,14 @@ class PullbackCASF(CASF):
         pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
             paper's J_iᵀ M_x,i J_i with its identity; not with ``directional``).
         escape: γ >= 0, the null-space escape speed as a fraction of ‖v‖ (module docstring; 0: off, the paper's form).
+        track: τ ∈ [0, 1], the fraction of the end-effector velocity lost to the metric that the other joints
+            give back (module docstring; 0: off).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
-                 pullback: str = "normal", escape: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
+                 pullback: str = "normal", escape: float = 0.0, track: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
                  tangent_floor: float = 0.25, compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
@@ -114,26 +129,57 @@ class PullbackCASF(CASF):
             raise ValueError(f"escape must be >= 0, got {escape}")
         if escape and points == "ee":
             raise ValueError("escape moves the body in the end-effector's null space: not with points='ee'")
+        if not 0.0 <= track <= 1.0:
+            raise ValueError(f"track must be in [0, 1], got {track}")
+        if track and points == "ee":
+            raise ValueError("track moves the body to keep the end-effector's velocity: not with points='ee'")
         self.escape = float(escape)
+        self.track = float(track)
         self.num_pair_rows = pairs
 
     def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
-        """Batch last: q̇ = M⁻¹ (v + the null-space escape) (Q, B) and the rows it was shaped by."""
+        """Batch last: q̇ = M⁻¹ (v + the null-space escape + the hand tracking) (Q, B) and the rows it was shaped by."""
         rows, rho, c = self._metric_t(xt, vt)
-        if self.escape and self.num_pair_rows:
-            vt = vt + self._escape_t(xt, vt, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
+        if not ((self.escape or self.track) and self.num_pair_rows):
+            return self._solve(vt, rows.n, rho, c), rows
+        _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
+        policy_v = vt
+        if self.escape:
+            vt = vt + self._escape_t(vt, jac, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
+            if self.directional:
+                rho, c = self._gains_t(rows, vt)
+        if self.track:
+            vt = vt + self._track_t(policy_v, vt, jac, rows.n, rho, c)
             if self.directional:
                 rho, c = self._gains_t(rows, vt)
         return self._solve(vt, rows.n, rho, c), rows
 
-    def _escape_t(self, xt: torch.Tensor, vt: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
-        """γ ‖v‖ ρ_max N_ee p̂ (Q, B) from the pair rows' normals m (P, Q, B) and blocking ρ (P, B)."""
+    def _escape_t(self, vt: torch.Tensor, jac: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+        """γ ‖v‖ ρ_max N_ee p̂ (Q, B) from v (Q, B), the end-effector Jacobian (B, 3, Q), the pair rows' normals m (P, Q, B)
+        and blocking ρ (P, B)."""
         push = (rho[:, None] * m).sum(0)  # (Q, B)
         size = push.norm(dim=0)
-        _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
-        eye = torch.eye(3, dtype=xt.dtype, device=xt.device)
+        eye = torch.eye(3, dtype=vt.dtype, device=vt.device)
         pinv = jac.mT @ torch.linalg.inv(jac @ jac.mT + ESCAPE_DAMPING**2 * eye)  # (B, Q, 3)
-        p = (push / size.clamp_min(torch.finfo(xt.dtype).tiny)).T[..., None]  # (B, Q, 1)
+        p = (push / size.clamp_min(torch.finfo(vt.dtype).tiny)).T[..., None]  # (B, Q, 1)
         null = (p - pinv @ (jac @ p))[..., 0].T  # (Q, B)
         scale = self.escape * vt.norm(dim=0) * rho.amax(0) * (size > 0)
         return scale * null
+
+    def _track_t(self, v: torch.Tensor, nominal: torch.Tensor, jac: torch.Tensor, n: torch.Tensor, rho: torch.Tensor,
+                 c: torch.Tensor) -> torch.Tensor:
+        """e = Aᵀ (A Aᵀ + λ² I)⁻¹ τ J (v − M⁻¹ v'), ‖e‖ <= ‖v‖ (Q, B): v the policy's velocity, v' the nominal so far
+        (Q, B), J (B, 3, Q), the metric's rows n (R, Q, B), ρ (R, B), c (B); A = J M⁻¹, Aᵀ = M⁻¹ Jᵀ (M symmetric)."""
+        dof, batch = v.shape
+        rows = n.shape[0]
+        columns = torch.cat([jac.permute(2, 1, 0), nominal[:, None]], dim=1).reshape(dof, 4 * batch)  # [Jᵀ | v'] per sample
+        solved = self._solve(columns, n.unsqueeze(2).expand(rows, dof, 4, batch).reshape(rows, dof, 4 * batch),
+                             rho.unsqueeze(1).expand(rows, 4, batch).reshape(rows, 4 * batch),
+                             c.expand(4, batch).reshape(4 * batch)).reshape(dof, 4, batch)  # M⁻¹ [Jᵀ | v'], one solve
+        a_t = solved[:, :3]  # (Q, 3, B)
+        lost = self.track * torch.einsum("bjq,qb->bj", jac, v - solved[:, 3])  # (B, 3)
+        eye = torch.eye(3, dtype=v.dtype, device=v.device)
+        y = torch.linalg.solve(torch.einsum("qib,qjb->bij", a_t, a_t) + ESCAPE_DAMPING**2 * eye, lost)  # (B, 3)
+        e = torch.einsum("qjb,bj->qb", a_t, y)
+        size = e.norm(dim=0)
+        return e * (v.norm(dim=0) / size.clamp_min(torch.finfo(v.dtype).tiny)).clamp(max=1.0)
