@@ -133,6 +133,7 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
     for p in pairs:
         against = rows[0] if p["against"] == "reference" else next(r for r in rows[1:] if r["method"] == p["against"])
         assert p["collision_difference"] == rows[2]["collision_rate"] - against["collision_rate"]
+    assert rows[2]["params"]["track"] == 1.0  # the Panda hammer's hand tracking (casf.arm.handlers.TRACK)
     save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
     data = np.load(tmp_path / "t.npz")
     assert data["casf-barrier/q"].shape[0] == 1 and data["casf-barrier/q"].shape[2] == 7
@@ -142,8 +143,10 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
 def test_one_ur5e_episode_end_to_end(ur5e, tmp_path):
     demos = generate_demos(ur5e, "hammer", count=3)
     policy = train_arm(demos, tmp_path / "p", arm_config(demos, steps=50, hidden=32, depth=1, warmup_steps=5), progress=False)
-    rows, runs = run_arm(ur5e, "hammer", "free", policy, episodes=1, methods=["casf-barrier"], progress=False, log=lambda line: None)
+    rows, runs = run_arm(ur5e, "hammer", "free", policy, episodes=1, methods=["casf-barrier"], progress=False, log=lambda line: None,
+                         track=0.5)
     assert rows[1]["collision_rate"] == 0 and runs.results["casf-barrier"][0].q.shape[1] == 6
+    assert rows[1]["params"]["track"] == 0.5  # the override reaches the handler's parameters
 
 
 def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, capsys):
@@ -159,6 +162,7 @@ def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, caps
         (["bench", "arm", "--robot", "ur5e", "--task", "hammer", "--policy", str(policy)], "policy for robot 'panda'"),
         (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", str(bad_scene)], "not valid JSON"),
         (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", "nowhere"], "unknown scenario"),
+        (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--track", "2"], "--track must be in [0, 1]"),
         (["run", "--robot", "panda", "--task", "hammer", "--policy", str(policy)], "exactly one of --host"),
     ]
     for argv, message in cases:

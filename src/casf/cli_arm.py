@@ -84,7 +84,8 @@ def cmd_bench_arm(args) -> None:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
     policy = load_arm_policy(args.policy, args.robot, task)
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
-                         log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress)
+                         log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress,
+                         track=_track(args.track))
     print(format_table(rows))
     paired = paired_comparisons(rows)
     if paired:
@@ -121,7 +122,7 @@ def cmd_run(args) -> None:
     progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     features = scene.get("features")
     observe_features = (lambda: list(features)) if features is not None else progress.features
-    handler = arm_handler(args.method, obstacles, robot, task, args.margin)
+    handler = arm_handler(args.method, obstacles, robot, task, args.margin, _track(args.track))
     dt = 0.05  # the policies' control period
     if args.sim:
         sim = ArmSim(robot, obstacles, visuals=progress.instance.geoms, dt=dt)
@@ -140,6 +141,12 @@ def cmd_run(args) -> None:
         print(f"MuJoCo clearance at the end: {1000 * sim.clearance():.1f} mm")
     if result.reason.value != "finished":
         sys.exit(1)
+
+
+def _track(value: float | None) -> float | None:
+    if value is not None and not 0.0 <= value <= 1.0:
+        raise ValueError(f"--track must be in [0, 1], got {value}")
+    return value
 
 
 def _robot_and_task(parser, robot: str = "panda") -> None:
@@ -179,6 +186,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.add_argument("--episodes", type=int, default=50)
     arm.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
     arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")
+    arm.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's, casf.arm.handlers.TRACK)")
     arm.add_argument("--json")
     arm.add_argument("--plots", help="folder for the end-effector paths, the swept-robot overlays (and GIFs with --video)")
     arm.add_argument("--trajectories", help="save every joint trajectory to this .npz")
@@ -194,6 +202,7 @@ def add_arm_commands(sub, bench, train) -> None:
     run.add_argument("--sim", action="store_true", help="MuJoCo behind the same RTDE interface")
     run.add_argument("--method", default="casf-barrier", help="the handler (none to disable shaping)")
     run.add_argument("--margin", type=float, default=0.01)
+    run.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's)")
     run.add_argument("--steps", type=int, default=200, help="control periods (20 Hz)")
     run.add_argument("--seed", type=int, default=100_000, help="the simulated task instance and start")
     run.set_defaults(func=cmd_run)

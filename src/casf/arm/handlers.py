@@ -27,15 +27,19 @@ TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
 ESCAPE = 6.0
 
 
-def method_params(robot: str, task: str, method: str) -> dict:
-    """The parameters ``method`` runs with on ``robot``'s ``task`` (beyond make_handler's defaults), as chosen above."""
+def method_params(robot: str, task: str, method: str, track: float | None = None) -> dict:
+    """The parameters ``method`` runs with on ``robot``'s ``task`` (beyond make_handler's defaults), as chosen above;
+    ``track`` overrides the hand tracking's τ."""
     if method not in ("casf-barrier", "casf-directional"):
         return {}
-    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task], "track": TRACK.get(robot, {}).get(task, 0.0)}
+    chosen = TRACK.get(robot, {}).get(task, 0.0) if track is None else float(track)
+    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task], "track": chosen}
 
 
-def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float) -> ConstraintHandler | None:
+def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float,
+                track: float | None = None) -> ConstraintHandler | None:
     """The handler ``method`` over the scene's obstacle specs, with the task's parameters (None for ``"none"``)."""
     if method == "none":
         return None
-    return make_handler(method, scene_fields(obstacles), robot=robot, margin=margin, **method_params(robot.name, task, method))
+    params = method_params(robot.name, task, method, track)
+    return make_handler(method, scene_fields(obstacles), robot=robot, margin=margin, **params)

@@ -79,12 +79,13 @@ def episode_steps(robot: Robot, task: str, seed: int, dt: float = DT) -> int:
 
 
 def run_method(robot: Robot, task: str, policy: StreamingFlowPolicy, method: str, seeds: Sequence[int],
-               obstacles: Sequence[list[dict]], steps: Sequence[int], margin: float = MARGIN, progress: bool = True) -> list[EpisodeResult]:
-    """Every episode under one method."""
+               obstacles: Sequence[list[dict]], steps: Sequence[int], margin: float = MARGIN, progress: bool = True,
+               track: float | None = None) -> list[EpisodeResult]:
+    """Every episode under one method (``track``: the barrier variants' hand tracking τ, None for the task's choice)."""
     origin = task_origin(robot)
     out = []
     for seed, placed, n in tqdm(list(zip(seeds, obstacles, steps)), desc=method, disable=not progress, leave=False):
-        handler = arm_handler(method, placed, robot, task, margin)
+        handler = arm_handler(method, placed, robot, task, margin, track)
         instance = sample_task(task, origin, seed)
         out.append(run_episode(robot, instance, placed, policy_controller(policy, handler), n, q0=start_configuration(robot, seed)))
     return out
@@ -138,8 +139,9 @@ def summarise(rows: list[dict], seeds: Sequence[int]) -> dict:
 
 def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,
             methods: Sequence[str] = ROBOT_METHODS, margin: float = MARGIN, dt: float = 0.05,
-            log: Callable[[str], None] = print, progress: bool = True) -> tuple[list[dict], ArmEpisodes]:
-    """The benchmark rows (the unobstructed reference first, then one per method) and every episode."""
+            log: Callable[[str], None] = print, progress: bool = True, track: float | None = None) -> tuple[list[dict], ArmEpisodes]:
+    """The benchmark rows (the unobstructed reference first, then one per method) and every episode;
+    ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK)."""
     seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
@@ -150,11 +152,11 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     results = {}
     for method in methods:
         began = time.perf_counter()
-        results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress)
+        results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress, track)
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
         row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds),
                "margin": margin if method != "none" else 0.0,
-               "params": method_params(robot.name, task, method), "seconds": time.perf_counter() - began}
+               "params": method_params(robot.name, task, method, track), "seconds": time.perf_counter() - began}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
@@ -171,8 +173,8 @@ def paired_comparisons(rows: list[dict]) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = ["| robot | task | scenario | method | collision rate | max penetration (mm) | min clearance (mm) | success | "
-             "EE path (m) | deviation (m) | joint RMS (rad) | limit violations | step (ms) |",
+    lines = [("| robot | task | scenario | method | collision rate | max penetration (mm) | min clearance (mm) | success | "
+              "EE path (m) | deviation (m) | joint RMS (rad) | limit violations | step (ms) |"),
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['robot']} | {r['task']} | {r['scenario']} | {r['method']} | {r['collision_rate']:.2f} | "
