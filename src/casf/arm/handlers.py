@@ -21,7 +21,8 @@ from casf.robots.scene import scene_fields
 # barrier / directional successes, τ = 0 → 1; the unobstructed policy's in brackets):
 #   Panda: hammer 18 / 9 → 23 / 24 (24), saw 9 / 12 → 6 / 23 (23), shelf 5 / 6 → 8 / 9 (24), pillar 18 / 21 → 16 / 16
 #   (22; τ = 0.25: 18 / 19, 0.5: 17 / 18): on the pillar the goal is reached only when the hand leaves the demonstrated path.
-#   UR5e: hammer 1 / 1 → 0 / 1 (24), pillar 0 / 0 → 0 / 0 (23): no gain (its body obstacles need another hand path), so off.
+#   UR5e: hammer 1 / 1 → 0 / 1 (24), pillar 0 / 0 → 0 / 0 (23), saw 3 / 5 → 2 / 5 (20), shelf 6 / 8 → 7 / 9 (24): 24 → 24
+#   over the four, no gain (its body obstacles need another hand path), so off (it costs a metric solve).
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
 ESCAPE = 6.0
