@@ -230,6 +230,18 @@ def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_bloc
     for name in ("casf-barrier", "casf-directional"):
         # here ‖e‖ <= ‖v‖ binds (the push drives the elbow straight in): 0.82 of the hand's velocity lost → 0.62
         assert lost[name, 0.0] > 0.7 and lost[name, 1.0] < lost[name, 0.0] - 0.15, lost
+    # 64 random policy velocities at the same state, one batch: the median loss falls by far more
+    # (measured: barrier 0.60 → 0.19, directional 0.074 → 0.001)
+    v = torch.randn(64, panda.dof, generator=torch.Generator().manual_seed(0), dtype=F64)
+    qs = q.expand(64, -1).contiguous()
+    _, jac_ee = panda.ee_point_and_jacobian(qs)
+    hand = (jac_ee @ v[..., None])[..., 0]
+    for name in ("casf-barrier", "casf-directional"):
+        median = {}
+        for tau in (0.0, 1.0):
+            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(qs, v)
+            median[tau] = float((((jac_ee @ u[..., None])[..., 0] - hand).norm(dim=-1) / hand.norm(dim=-1)).median())
+        assert median[1.0] < 0.4 * median[0.0], (name, median)
 
 
 def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_arguments(robot):
