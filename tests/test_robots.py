@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from casf import CBFQP, PullbackCASF, Robot, Sphere
-from casf.bench.arm_barrier import elbow_scene, elbow_starts, push_elbow
+from casf.bench.arm_barrier import elbow_scene, elbow_starts, push_elbow, run_arm_barrier
 from casf.methods import ROBOT_METHODS, make_handler
 from casf.robots.scene import MujocoScene, add_obstacles, load_obstacles, scene_fields
 
@@ -242,6 +242,12 @@ def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_bloc
             u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(qs, v)
             median[tau] = float((((jac_ee @ u[..., None])[..., 0] - hand).norm(dim=-1) / hand.norm(dim=-1)).median())
         assert median[1.0] < 0.4 * median[0.0], (name, median)
+
+
+def test_the_arm_barrier_benchmark_runs_the_escape_and_tracking_variants_and_mujoco_sees_no_collision():
+    rows = run_arm_barrier("panda", ["none", "casf-directional+escape+track"], rollouts=24, steps=40)
+    assert [r["method"] for r in rows] == ["none", "casf-directional+escape+track"]
+    assert rows[0]["collision_rate"] > 0.5 and rows[1]["collision_rate"] == 0 and rows[1]["min_clearance"] > 0
 
 
 def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_arguments(robot):

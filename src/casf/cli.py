@@ -74,14 +74,13 @@ def cmd_bench_barrier(args) -> None:
 
 
 def cmd_bench_arm_barrier(args) -> None:
-    from casf.bench.arm_barrier import run_arm_barrier
+    from casf.bench.arm_barrier import BARRIER_METHODS, run_arm_barrier
     from casf.bench.report import write_report
-    from casf.methods import ROBOT_METHODS
 
-    methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
-    unknown = [m for m in methods if m not in ROBOT_METHODS]
+    methods = args.methods.split(",") if args.methods else list(BARRIER_METHODS)
+    unknown = [m for m in methods if m not in BARRIER_METHODS]
     if unknown:
-        raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
+        raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(BARRIER_METHODS)}")
     rows = run_arm_barrier(args.robot, methods, rollouts=args.rollouts, steps=args.steps, dt=args.dt, seed=args.seed,
                            progress=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
     print("| method | rollouts | collision rate | max penetration (mm) | min clearance (mm) | joint-limit crossings | mean h / dt |")
@@ -375,7 +374,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     arm_barrier = bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
     arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
-    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
+    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape and casf-directional+escape+track)")
     arm_barrier.add_argument("--rollouts", type=int, default=1000, help="random starts (those in contact are dropped)")
     arm_barrier.add_argument("--steps", type=int, default=80)
     arm_barrier.add_argument("--dt", type=float, default=0.02)

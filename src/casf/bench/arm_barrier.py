@@ -15,12 +15,17 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import torch
 
+from casf.arm.handlers import ESCAPE
 from casf.methods import ROBOT_METHODS, make_handler
 from casf.robots import Robot
 from casf.robots.scene import MujocoScene, scene_fields
 
 F64 = torch.float64
 ELBOW = {"panda": "link4", "ur5e": "forearm_link"}
+# The barrier variants with the arm's redundancy, as `casf bench arm` runs them: (method, parameters).
+VARIANTS = {"casf-barrier+escape": ("casf-barrier", {"escape": ESCAPE}),
+            "casf-directional+escape+track": ("casf-directional", {"escape": ESCAPE, "track": 1.0})}
+BARRIER_METHODS = (*ROBOT_METHODS, *VARIANTS)
 
 
 def elbow_scene(robot: Robot) -> tuple[list[dict], int]:
@@ -51,9 +56,10 @@ def push_elbow(robot: Robot, handler, q: torch.Tensor, link: int, target: torch.
         yield q, h
 
 
-def run_arm_barrier(robot_name: str = "panda", methods=ROBOT_METHODS, rollouts: int = 1000, steps: int = 80,
+def run_arm_barrier(robot_name: str = "panda", methods=BARRIER_METHODS, rollouts: int = 1000, steps: int = 80,
                     dt: float = 0.02, seed: int = 0, progress: Callable[[str], None] | None = None) -> list[dict]:
-    """One row per method: MuJoCo collision rate, max penetration, min clearance, joint-limit crossings, step use."""
+    """One row per method (a name of :data:`BARRIER_METHODS`): MuJoCo collision rate, max penetration, min clearance,
+    joint-limit crossings, step use."""
     robot = Robot.load(robot_name)
     specs, link = elbow_scene(robot)
     scene = MujocoScene(robot, specs)
@@ -63,7 +69,8 @@ def run_arm_barrier(robot_name: str = "panda", methods=ROBOT_METHODS, rollouts: 
     lower, upper = robot.joint_limits.lower, robot.joint_limits.upper
     rows = []
     for method in methods:
-        handler = make_handler(method, scene_fields(specs), robot=robot)
+        base, params = VARIANTS.get(method, (method, {}))
+        handler = make_handler(base, scene_fields(specs), robot=robot, **params)
         lowest = np.full(len(starts), np.inf)
         limit_crossings, fractions = 0, []
         start = time.perf_counter()
