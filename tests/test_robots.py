@@ -176,44 +176,42 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["tracking"] > 0).all(), results["tracking"].min()  # and so does the hand tracking
 
 
-def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_does_not_approach(panda):
-    """Pushed straight at the obstacle the plain shaper stalls (q̇ ≈ 0); with the escape the arm moves, and the
-    blocked point still does not approach (M⁻¹ brakes the sum). (What moves is measured, not designed: here
-    mostly the wrist — M⁻¹ brakes the escape's elbow part, and the rest of it is no longer in the null space.)"""
-    specs, link = elbow_scene(panda)
-    target = torch.tensor(specs[0]["center"], dtype=F64)
-    q = panda.home[None] + 0.0
-    sel = panda.point_link == link
-    plain = make_handler("casf-directional", scene_fields(specs), robot=panda)
-    for _ in range(60):  # walk the elbow up to the obstacle with the plain shaper
-        x, jac = panda.points_and_jacobians(q)
-        push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
-        q, _ = plain.euler_step(q, push / push.norm(), 0.02)
-    escape = make_handler("casf-directional", scene_fields(specs), robot=panda, escape=6.0)
-    push = push / push.norm()
-    u_plain, u_escape = plain(q, push), escape(q, push)
-    assert u_plain.norm() < 0.25 < u_escape.norm()  # stalled vs moving
-    x, jac = panda.points_and_jacobians(q)
-    d = (x[0, sel] - target).norm(dim=-1)
-    nearest = d.argmin()
-    normal = (x[0, sel][nearest] - target) / d[nearest]
-    assert float(normal @ (jac[0, sel][nearest] @ u_escape[0])) > -1e-4  # the blocked point does not approach
-
-
-def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_blocked_point_still_does_not_approach(panda):
-    """At a stalled elbow, a policy velocity that moves the hand: the escape alone loses most of the hand's velocity;
-    tracking (τ = 1) gives part of it back through the other joints, and the blocked point still does not approach."""
+def stalled_elbow(panda):
+    """The Panda walked by the plain directional barrier, elbow first, up to the elbow scene's obstacle:
+    (fields, q (1, Q), the last unit push (1, Q), approach(u) = the blocked point's rate of approach under q̇ = u)."""
     specs, link = elbow_scene(panda)
     target = torch.tensor(specs[0]["center"], dtype=F64)
     fields = scene_fields(specs)
     q = panda.home[None] + 0.0
     sel = panda.point_link == link
     plain = make_handler("casf-directional", fields, robot=panda)
-    for _ in range(60):  # walk the elbow up to the obstacle
+    for _ in range(60):
         x, jac = panda.points_and_jacobians(q)
         push = (jac[:, sel].mean(1).mT @ (target - x[:, sel].mean(1)).unsqueeze(-1)).squeeze(-1)
         q, _ = plain.euler_step(q, push / push.norm(), 0.02)
-    v = push / push.norm()
+    x, jac = panda.points_and_jacobians(q)
+    d = (x[0, sel] - target).norm(dim=-1)
+    nearest = d.argmin()
+    normal = (x[0, sel][nearest] - target) / d[nearest]
+    return fields, q, push / push.norm(), lambda u: -float(normal @ (jac[0, sel][nearest] @ u[0]))
+
+
+def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_does_not_approach(panda):
+    """Pushed straight at the obstacle the plain shaper stalls (q̇ ≈ 0); with the escape the arm moves, and the
+    blocked point still does not approach (M⁻¹ brakes the sum). (What moves is measured, not designed: here
+    mostly the wrist — M⁻¹ brakes the escape's elbow part, and the rest of it is no longer in the null space.)"""
+    fields, q, push, approach = stalled_elbow(panda)
+    plain = make_handler("casf-directional", fields, robot=panda)
+    escape = make_handler("casf-directional", fields, robot=panda, escape=6.0)
+    u_plain, u_escape = plain(q, push), escape(q, push)
+    assert u_plain.norm() < 0.25 < u_escape.norm()  # stalled vs moving
+    assert approach(u_escape) < 1e-4  # the blocked point does not approach
+
+
+def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_blocked_point_still_does_not_approach(panda):
+    """At a stalled elbow, a policy velocity that moves the hand: the escape alone loses most of the hand's velocity;
+    tracking (τ = 1) gives part of it back through the other joints, and the blocked point still does not approach."""
+    fields, q, v, approach = stalled_elbow(panda)
     _, jac_ee = panda.ee_point_and_jacobian(q)
     hand = jac_ee[0] @ v[0]
     assert hand.norm() > 0.1  # the push moves the hand too
@@ -222,11 +220,7 @@ def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_bloc
         for name in ("casf-barrier", "casf-directional"):
             u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(q, v)
             lost[name, tau] = float((jac_ee[0] @ u[0] - hand).norm() / hand.norm())
-            x, jac = panda.points_and_jacobians(q)
-            d = (x[0, sel] - target).norm(dim=-1)
-            nearest = d.argmin()
-            normal = (x[0, sel][nearest] - target) / d[nearest]
-            assert float(normal @ (jac[0, sel][nearest] @ u[0])) > -1e-4, (name, tau)  # the blocked point does not approach
+            assert approach(u) < 1e-4, (name, tau)  # the blocked point does not approach
     for name in ("casf-barrier", "casf-directional"):
         # here ‖e‖ <= ‖v‖ binds (the push drives the elbow straight in): 0.82 of the hand's velocity lost → 0.62
         assert lost[name, 0.0] > 0.7 and lost[name, 1.0] < lost[name, 0.0] - 0.15, lost
