@@ -65,6 +65,12 @@ def test_mujoco_frames_are_reused_only_for_the_same_configuration(panda):
     panda.frames(q2)
     q2 += 0.1  # the caller changes its tensor in place: the kept key is a copy
     assert torch.allclose(panda.frames(q2)[1], panda.kinematics(q2)[1], atol=1e-10)
+    with torch.inference_mode():  # frames made in inference mode stay there: autograd could not save them
+        inside = panda.frames(q)
+        assert inside[1].is_inference() and panda.frames(q)[1] is inside[1]
+    outside = panda.frames(q)
+    assert not outside[1].is_inference()
+    (outside[1] * q.clone().requires_grad_().sum()).sum().backward()
 
 
 def test_body_spheres_cover_every_moving_link_tightly(robot):

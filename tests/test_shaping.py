@@ -192,6 +192,31 @@ def test_psd_solve_matches_lapack_and_drops_dependent_rows():
     assert torch.isfinite(x).all() and torch.allclose(a @ x, b, atol=1e-9)
 
 
+@pytest.mark.parametrize("dim, k", [(2, 5), (3, 9), (7, 62)])
+def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k):
+    """The small-batch route (batch-first LAPACK) equals the entry-wise batch-last route, with blocked rows
+    (ρ = 1, two at once: the exact route) and a dependent blocked pair (its capacitance singular), and
+    R right-hand sides (D, R, B) equal R separate solves."""
+    from casf.shaping.metric import _inverse_batch_last, _inverse_few_samples, apply_inverse_metric
+
+    g = torch.Generator().manual_seed(dim)
+    batch = 6
+    n = torch.nn.functional.normalize(torch.randn(k, dim, batch, generator=g, dtype=F64), dim=1)
+    n[1, :, 5] = -n[0, :, 5]  # sample 5: two blocked rows along one line
+    rho = 0.95 * torch.rand(k, batch, generator=g, dtype=F64)
+    rho[0] = 1.0
+    rho[1, 3:] = 1.0
+    c = 0.5 + torch.rand(batch, generator=g, dtype=F64)
+    v = torch.randn(dim, 4, batch, generator=g, dtype=F64)
+    few, last = _inverse_few_samples(v, n, rho, c), _inverse_batch_last(v, n, rho, c)
+    assert torch.isfinite(few).all()
+    assert torch.allclose(few, last, atol=1e-12)
+    each = torch.stack([apply_inverse_metric(v[:, j], n, rho, c) for j in range(4)], dim=1)
+    assert torch.allclose(apply_inverse_metric(v, n, rho, c), each, atol=1e-14)
+    for row in (0, 1):  # blocked: no motion against the rows' normals where both are blocked
+        assert ((n[row].unsqueeze(1) * few).sum(0)[:, 3:].abs() < 1e-12).all()
+
+
 def test_bad_input_errors():
     shaper = CASF(Sphere([0.0, 0.0], 0.5))
     with pytest.raises(ValueError, match="same shape"):

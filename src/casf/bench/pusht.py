@@ -253,7 +253,7 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     command_violations, command_clearance = np.zeros(len(envs), dtype=int), np.full(len(envs), np.inf)
     images = [[env.render()] for env in envs] if frames else None
     policy.reset()
-    with torch.no_grad():
+    with torch.inference_mode():
         for step in range(max_steps):
             action_t = policy.act(states, states[:, :2].double(), handler)
             action = action_t.numpy()

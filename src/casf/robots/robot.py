@@ -146,12 +146,14 @@ class Robot(nn.Module):
         The last answer is kept and returned again for the same q (same dtype, equal values): a
         shaper's Euler step asks for one q's frames up to three times (its rows, the escape's
         end-effector Jacobian, and the next step's rows at the point its end-of-step check just
-        evaluated). Callers must not write into the returned tensors.
+        evaluated). Callers must not write into the returned tensors. Frames made under
+        ``torch.inference_mode`` are not handed out of it (autograd cannot save them).
         """
         import mujoco
 
         last = self._last_frames
-        if last is not None and last[0].dtype == q.dtype and last[0].shape == q.shape and torch.equal(last[0], q):
+        if (last is not None and last[0].dtype == q.dtype and last[0].shape == q.shape and torch.equal(last[0], q)
+                and (torch.is_inference_mode_enabled() or not last[0].is_inference())):
             return last[1]
         if self._mj_data is None:
             self._mj_data = mujoco.MjData(self._mj_model)

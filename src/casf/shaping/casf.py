@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -21,6 +22,17 @@ CHECK_ROUNDING = 16  # × eps: a checked distance's own rounding (3.6e-15 in flo
 CHECK_DEPTH = 1e-6  # ... where the distance is below −CHECK_DEPTH (a state well inside, as a robot's measured start in the margin band)
 SHRINK_SAFETY = 0.9  # a failed step is cut to this fraction of the largest step its loss model allows ...
 MAX_SHRINK = 0.9  # ... and to at most this fraction of itself
+
+
+class RowTerms(NamedTuple):
+    """What the gains take from the rows alone, batch last (computed once per state, shared by every
+    velocity the state's metric is asked about): the Gaussian influence exp(−κ d²) (R, B), the normal
+    stiffness excess (α rate² − β)⁺ q (R, B), the schedule's denominator q (R, B) and β (R, 1)."""
+
+    influence: Tensor
+    stiffness: Tensor
+    q: Tensor
+    beta: Tensor
 
 
 class CASF(ConstraintHandler):
@@ -144,7 +156,7 @@ class CASF(ConstraintHandler):
             check_same_shape(x, v)
         elif self.directional:
             raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
-        rows, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
+        rows, _, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
         batch = x.shape[:-1]
         return (
             rows.d.T.reshape(*batch, -1),
@@ -236,56 +248,59 @@ class CASF(ConstraintHandler):
         _, n, rho, c = self.gains(x, v)
         return dense_metric(n, rho, c)
 
-    def _gains_t(self, rows: ConstraintRows, v: Tensor | None, u: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """Batch last: rows (d less the margin) and v (D, B) -> ρ (R, B), c (B); u: see :meth:`_influence_t`."""
+    def _row_terms_t(self, rows: ConstraintRows) -> RowTerms:
+        """Batch last: the parts of the gains that the rows fix (d less the margin), whatever the velocity."""
         d = rows.d
         alpha, beta = self.alpha.to(d)[:, None], self.beta.to(d)[:, None]  # (R, 1)
-        w = self._influence_t(d, rows.n, v, u)
-        c = (1.0 + (w * beta).sum(0)).clamp_min(self.tangent_floor)
         p, q = normal_stiffness_ratio(d, alpha, self.schedule)
         if rows.extra is not None:  # a constant stiffness on top of the schedule: (α + e) = (p + e q) / q
             p = p + rows.extra * q
         if rows.rate is not None:  # pulled back: J_iᵀ α n nᵀ J_i = α ‖J_iᵀ n‖² m mᵀ
             p = p * rows.rate.square()
-        excess = w * (p - beta * q).clamp_min(0.0)  # w (α rate² − β)⁺ q
-        rho = excess / (excess + c * q).clamp_min(torch.finfo(d.dtype).tiny)
+        return RowTerms(gaussian_influence(d, self.kappa.to(d)[:, None]), (p - beta * q).clamp_min(0.0), q, beta)
+
+    def _gains_t(self, terms: RowTerms, gate: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Batch last: ρ (R, B) and c (B) from the rows' terms and, in directional mode, the approach gate (R, B).
+
+        w = exp(−κ d²) g, c = max(1 + Σ w β, floor), ρ = w (α rate² − β)⁺ q / (w (α rate² − β)⁺ q + c q).
+        """
+        w = terms.influence if gate is None else terms.influence * gate
+        c = (1.0 + (w * terms.beta).sum(0)).clamp_min(self.tangent_floor)
+        excess = w * terms.stiffness  # w (α rate² − β)⁺ q
+        rho = excess / (excess + c * terms.q).clamp_min(torch.finfo(excess.dtype).tiny)
         return rho, c
 
-    def _influence_t(self, d: Tensor, n: Tensor, v: Tensor | None, u: Tensor | None = None) -> Tensor:
-        """w_k (K, B): the Gaussian influence, times the approach gate in directional mode.
+    def _gate(self, rows: ConstraintRows, v: Tensor) -> Tensor | None:
+        """The approach gate g(s_k(v)) (R, B) in directional mode, None otherwise (tangent rows are refused in
+        directional mode by PullbackCASF)."""
+        return _gate_t(rows.n, v, self.gate_width) if self.directional else None
 
-        The gate opens for constraints that v approaches and, given a first shaped velocity u,
-        for those that u approaches: g_k = max(g(s_k(v)), g(s_k(u))).
-        """
-        w = gaussian_influence(d, self.kappa.to(d)[:, None])
-        if self.directional:  # (tangent rows are refused in directional mode by PullbackCASF)
-            gate = _gate_t(n, v, self.gate_width)
-            w = w * (gate if u is None else torch.maximum(gate, _gate_t(n, u, self.gate_width)))
-        return w
-
-    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, Tensor, Tensor]:
-        """Batch last: xt, vt (D, B) -> the rows (distances less the margin), ρ (R, B), c (B)."""
+    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, RowTerms, Tensor | None, Tensor, Tensor]:
+        """Batch last: xt, vt (D, B) -> the rows (distances less the margin), their terms, v's gate, ρ (R, B), c (B)."""
         rows = _less_margin(self.constraints.rows_t(xt), self.margin)
-        rho, c = self._gains_t(rows, vt)
-        return rows, rho, c
+        terms = self._row_terms_t(rows)
+        gate = None if vt is None else self._gate(rows, vt)
+        rho, c = self._gains_t(terms, gate)
+        return rows, terms, gate, rho, c
 
-    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, Tensor, Tensor]:
-        """Batch last: (rows, ρ, c) of the metric that shapes vt.
+    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, RowTerms, Tensor, Tensor]:
+        """Batch last: (rows, their terms, ρ, c) of the metric that shapes vt.
 
         Directional mode takes two passes: a constraint that v departs from can be approached
         by M⁻¹ v once another constraint has pushed it aside (at the corner of an acute wedge
         the push out of one wall points into the other), so the gates open again for every
-        constraint the first answer approaches. Ungated, such a constraint would be met
-        head-on and stop the Euler steps short (the step bound would shrink with its d).
+        constraint the first answer u approaches: g_k = max(g(s_k(v)), g(s_k(u))). Ungated, such
+        a constraint would be met head-on and stop the Euler steps short (the step bound would
+        shrink with its d).
         """
-        rows, rho, c = self._front(xt, vt)
+        rows, terms, gate, rho, c = self._front(xt, vt)
         if self.directional:
-            rho, c = self._gains_t(rows, vt, self._solve(vt, rows.n, rho, c))
-        return rows, rho, c
+            rho, c = self._gains_t(terms, torch.maximum(gate, self._gate(rows, self._solve(vt, rows.n, rho, c))))
+        return rows, terms, rho, c
 
     def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
         """Batch last: ṽ (D, B) and the rows it was shaped by."""
-        rows, rho, c = self._metric_t(xt, vt)
+        rows, _, rho, c = self._metric_t(xt, vt)
         return self._solve(vt, rows.n, rho, c), rows
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:

@@ -22,7 +22,7 @@ Entries = list[list[Tensor]]  # a[i][j] for j <= i, each of shape (...)
 SMALL_BATCH = 256  # up to this many systems, LAPACK's per-call cost beats one pass per entry
 
 
-def _small(t: Tensor) -> bool:
+def small_batch(t: Tensor) -> bool:
     """Eager and at most SMALL_BATCH systems (under torch.compile the entry-wise form fuses instead)."""
     return t.shape[-1] <= SMALL_BATCH and not torch.compiler.is_compiling()
 
@@ -33,7 +33,7 @@ def gram(a: Tensor, b: Tensor) -> Tensor:
     One einsum for small eager batches; one contiguous pass per entry otherwise (an einsum
     over a trailing batch axis becomes a batched matmul of tiny matrices, slow on CPU).
     """
-    if _small(a):
+    if small_batch(a):
         return torch.einsum("sxb,txb->stb", a, b)
     return torch.stack([torch.stack([(a_s * b_t).sum(0) for b_t in b]) for a_s in a])
 
@@ -41,17 +41,26 @@ def gram(a: Tensor, b: Tensor) -> Tensor:
 def solve_psd(A: Tensor, rhs: Tensor) -> Tensor:
     """X with A X = rhs for symmetric PSD A (n, n, B) and rhs (n, r, B), batch last.
 
-    Small eager batches: LAPACK's Cholesky, unless it reports a matrix that is not positive
-    definite; then, for large batches and under torch.compile, :func:`solve_psd_entries`
-    (which drops dependent unknowns).
+    Small eager batches: :func:`solve_psd_first`; large batches and under torch.compile,
+    :func:`solve_psd_entries` (which drops dependent unknowns).
     """
-    n = A.shape[0]
-    if _small(A):
-        factor, info = torch.linalg.cholesky_ex(A.permute(2, 0, 1))
-        if not bool(info.any()):
-            return torch.cholesky_solve(rhs.permute(2, 0, 1), factor).permute(1, 2, 0)
-    x = solve_psd_entries([[A[i, j] for j in range(i + 1)] for i in range(n)], list(rhs.unbind(0)))
-    return torch.stack(x)
+    if small_batch(A):
+        return solve_psd_first(A.permute(2, 0, 1), rhs.permute(2, 0, 1)).permute(1, 2, 0)
+    return torch.stack(solve_psd_entries([[A[i, j] for j in range(i + 1)] for i in range(A.shape[0])], list(rhs.unbind(0))))
+
+
+def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
+    """X with A X = rhs, batch first: A (B, n, n) symmetric PSD, rhs (B, n, r) -> (B, n, r).
+
+    LAPACK's Cholesky, unless it reports a matrix that is not positive definite; then
+    :func:`solve_psd_entries`, which drops the dependent unknowns.
+    """
+    factor, info = torch.linalg.cholesky_ex(A)
+    if not bool(info.any()):
+        return torch.cholesky_solve(rhs, factor)
+    n = A.shape[-1]
+    at, bt = A.permute(1, 2, 0), rhs.permute(1, 2, 0)
+    return torch.stack(solve_psd_entries([[at[i, j] for j in range(i + 1)] for i in range(n)], list(bt.unbind(0)))).permute(2, 0, 1)
 
 
 def solve_psd_entries(a: Entries, b: list[Tensor]) -> list[Tensor]:

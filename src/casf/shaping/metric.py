@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from casf.shaping.linalg import gram, solve_psd
+from casf.shaping.linalg import gram, small_batch, solve_psd, solve_psd_first
 
 EXACT = 2  # constraints on the exact (compliance) route when K > D
 
@@ -63,15 +63,27 @@ def _take_largest(rho: Tensor, normals: Tensor) -> tuple[Tensor, Tensor, Tensor]
 def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
     """ṽ = M⁻¹ v for M = c (I + N diag(ρ/(1−ρ)) Nᵀ), batch last.
 
-    Shapes: v (D, B), normals (K, D, B) unit, rho (K, B) in [0, 1], c (B,) > 0 -> (D, B).
+    Shapes: v (D, B), or (D, R, B) for R right-hand sides under one metric; normals (K, D, B)
+    unit, rho (K, B) in [0, 1], c (B,) > 0 -> like v.
     Exact for blocked constraints (ρ = 1) when K <= D, and for K > D whenever at
     most ``EXACT`` of them are blocked at one state; a blocked normal that
     depends on other blocked normals is redundant and dropped.
     """
     k, dim = normals.shape[:2]
+    columns = v if v.ndim == 3 else v.unsqueeze(1)  # (D, R, B)
     if k == 1:  # Sherman–Morrison: ṽ = (v − ρ n (n·v)) / c
-        n = normals[0]
-        return (v - rho[0] * n * _dot(n, v)) / c
+        n = normals[0].unsqueeze(1)
+        out = (columns - rho[0] * n * _dot(n, columns)) / c
+    elif k > dim and small_batch(normals):
+        out = _inverse_few_samples(columns, normals, rho, c)
+    else:
+        out = _inverse_batch_last(columns, normals, rho, c)
+    return out if v.ndim == 3 else out[:, 0]
+
+
+def _inverse_batch_last(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
+    """M⁻¹ v, v (D, R, B), one contiguous pass over the batch per entry (large batches, torch.compile)."""
+    k, dim = normals.shape[:2]
     if k <= dim:  # every constraint on the exact route, B = I
         selected_rho = rho  # (S, B)
         m = rho.sqrt().unsqueeze(1) * normals  # rows √ρ_k n_kᵀ, (S, D, B)
@@ -85,8 +97,27 @@ def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> 
         m = torch.stack([r.sqrt() * n for r, n in chosen])  # (S, D, B)
         eye = torch.eye(dim, dtype=v.dtype, device=v.device).unsqueeze(-1)
         b = eye + gram((_stiffness(rest).unsqueeze(1) * normals).transpose(0, 1), normals.transpose(0, 1))  # (D, D, B)
-        sol = solve_psd(b, torch.cat([m.transpose(0, 1), v.unsqueeze(1)], dim=1))  # B⁻¹ [Mₛ | v], (D, S + 1, B)
-        b_inv_m, b_inv_v = sol[:, :-1].transpose(0, 1), sol[:, -1]
+        sol = solve_psd(b, torch.cat([m.transpose(0, 1), v], dim=1))  # B⁻¹ [Mₛ | v], (D, S + R, B)
+        b_inv_m, b_inv_v = sol[:, : len(chosen)].transpose(0, 1), sol[:, len(chosen):]
     capacitance = gram(m, b_inv_m) + torch.diag_embed((1.0 - selected_rho).T).permute(1, 2, 0)  # Λ + Mₛᵀ B⁻¹ Mₛ
-    z = solve_psd(capacitance, (m * b_inv_v).sum(1, keepdim=True))[:, 0]  # (S, B)
-    return (b_inv_v - (z.unsqueeze(1) * b_inv_m).sum(0)) / c
+    z = solve_psd(capacitance, gram(m, b_inv_v.transpose(0, 1)))  # (S, R, B)
+    return (b_inv_v - (z.unsqueeze(1) * b_inv_m.unsqueeze(2)).sum(0)) / c
+
+
+def _inverse_few_samples(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
+    """M⁻¹ v for K > D on a small eager batch, v (D, R, B): the same Woodbury split as
+    :func:`_inverse_batch_last` in batch-first matrix products (a third of the operations; at
+    batch 1 every operation's fixed cost is what counts)."""
+    _, dim, batch = normals.shape
+    exact = min(EXACT, dim)
+    rho_s, index = rho.topk(exact, dim=0)  # (S, B)
+    n_s = normals.gather(0, index.unsqueeze(1).expand(exact, dim, batch))  # (S, D, B)
+    rows = normals.permute(2, 0, 1)  # (B, K, D)
+    stiffness = _stiffness(rho.scatter(0, index, 0.0)).T.unsqueeze(-1)  # (B, K, 1)
+    b = rows.mT @ (stiffness * rows) + torch.eye(dim, dtype=v.dtype, device=v.device)  # (B, D, D)
+    m = (rho_s.sqrt().unsqueeze(1) * n_s).permute(2, 1, 0)  # (B, D, S)
+    sol = solve_psd_first(b, torch.cat([m, v.permute(2, 0, 1)], dim=2))  # B⁻¹ [Mₛ | v], (B, D, S + R)
+    b_inv_m, b_inv_v = sol[..., :exact], sol[..., exact:]
+    capacitance = m.mT @ b_inv_m + torch.diag_embed(1.0 - rho_s.T)  # (B, S, S)
+    z = solve_psd_first(capacitance, m.mT @ b_inv_v)  # (B, S, R)
+    return ((b_inv_v - b_inv_m @ z) / c[:, None, None]).permute(1, 2, 0)

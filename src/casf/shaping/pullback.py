@@ -139,7 +139,7 @@ class PullbackCASF(CASF):
 
     def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
         """Batch last: q̇ = M⁻¹ (v + the null-space escape + the hand tracking) (Q, B) and the rows it was shaped by."""
-        rows, rho, c = self._metric_t(xt, vt)
+        rows, terms, rho, c = self._metric_t(xt, vt)
         if not ((self.escape or self.track) and self.num_pair_rows):
             return self._solve(vt, rows.n, rho, c), rows
         _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
@@ -147,11 +147,11 @@ class PullbackCASF(CASF):
         if self.escape:
             vt = vt + self._escape_t(vt, jac, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
             if self.directional:
-                rho, c = self._gains_t(rows, vt)
+                rho, c = self._gains_t(terms, self._gate(rows, vt))
         if self.track:
             vt = vt + self._track_t(policy_v, vt, jac, rows.n, rho, c)
             if self.directional:
-                rho, c = self._gains_t(rows, vt)
+                rho, c = self._gains_t(terms, self._gate(rows, vt))
         return self._solve(vt, rows.n, rho, c), rows
 
     def _escape_t(self, vt: torch.Tensor, jac: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
@@ -170,12 +170,8 @@ class PullbackCASF(CASF):
                  c: torch.Tensor) -> torch.Tensor:
         """e = Aᵀ (A Aᵀ + λ² I)⁻¹ τ J (v − M⁻¹ v'), ‖e‖ <= ‖v‖ (Q, B): v the policy's velocity, v' the nominal so far
         (Q, B), J (B, 3, Q), the metric's rows n (R, Q, B), ρ (R, B), c (B); A = J M⁻¹, Aᵀ = M⁻¹ Jᵀ (M symmetric)."""
-        dof, batch = v.shape
-        rows = n.shape[0]
-        columns = torch.cat([jac.permute(2, 1, 0), nominal[:, None]], dim=1).reshape(dof, 4 * batch)  # [Jᵀ | v'] per sample
-        solved = self._solve(columns, n.unsqueeze(2).expand(rows, dof, 4, batch).reshape(rows, dof, 4 * batch),
-                             rho.unsqueeze(1).expand(rows, 4, batch).reshape(rows, 4 * batch),
-                             c.expand(4, batch).reshape(4 * batch)).reshape(dof, 4, batch)  # M⁻¹ [Jᵀ | v'], one solve
+        columns = torch.cat([jac.permute(2, 1, 0), nominal[:, None]], dim=1)  # [Jᵀ | v'] per sample, (Q, 4, B)
+        solved = self._solve(columns, n, rho, c)  # M⁻¹ [Jᵀ | v'], one solve
         a_t = solved[:, :3]  # (Q, 3, B)
         lost = self.track * torch.einsum("bjq,qb->bj", jac, v - solved[:, 3])  # (B, 3)
         eye = torch.eye(3, dtype=v.dtype, device=v.device)
