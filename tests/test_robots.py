@@ -73,6 +73,21 @@ def test_mujoco_frames_are_reused_only_for_the_same_configuration(panda):
     (outside[1] * q.clone().requires_grad_().sum()).sum().backward()
 
 
+def test_pair_distances_are_reused_until_the_configuration_or_an_obstacle_changes(panda):
+    from casf.robots.constraints import RobotConstraints
+
+    sphere = Sphere(torch.tensor([[0.4, 0.0, 0.5]], dtype=torch.float64), 0.05)
+    constraints = RobotConstraints(panda, sphere)
+    q = random_q(panda, 2, 5)
+    first = constraints.checked_t(q.T.contiguous())
+    assert torch.equal(constraints.rows_t(q.T.contiguous()).checked, first)  # the rows reuse the check's distances
+    with torch.no_grad():
+        sphere.center += 0.1  # moved in place: recomputed
+    moved = constraints.checked_t(q.T.contiguous())
+    fresh = RobotConstraints(panda, Sphere(sphere.center.clone(), 0.05)).checked_t(q.T.contiguous())
+    assert not torch.allclose(moved, first) and torch.equal(moved, fresh)
+
+
 def test_body_spheres_cover_every_moving_link_tightly(robot):
     links = set(robot.point_link.tolist())
     assert robot.num_points == 15 * len(links) and len(links) == robot.dof

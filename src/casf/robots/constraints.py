@@ -27,6 +27,7 @@ from torch import Tensor, nn
 from casf.fields import ConstraintRows, DistanceField, FieldStack
 from casf.fields.base import perpendicular_unit, unit_or_fallback
 from casf.robots.kinematics import point_positions
+from casf.robots.memo import LastAnswer
 from casf.robots.robot import Robot
 
 POINT_SETS = ("body", "ee")
@@ -81,6 +82,7 @@ class RobotConstraints(nn.Module):
         self.num_components = self.num_pairs_rows + self.num_tangent_rows + (2 * robot.dof if limits else 0)
         if self.num_components == 0:
             raise ValueError("no constraints: give workspace fields or keep the joint limits")
+        self._last_pairs = LastAnswer()  # of the last _pairs call
 
     # ---- what the shapers call (batch last) ----
     def rows_t(self, qt: Tensor) -> ConstraintRows:
@@ -89,9 +91,8 @@ class RobotConstraints(nn.Module):
         parts_d, parts_n, parts_rate, parts_curv = [], [], [], []
         checked = far = None
         if self.workspace is not None:
-            rot, origin, axes, anchors = self.robot.frames(q)
-            x = point_positions(rot, origin, self.local.to(q), self.link)  # (B, P, 3)
-            d_all, n_all = self._pair_distances(x)  # (B, P·K), (B, P·K, 3)
+            _, _, axes, anchors = self.robot.frames(q)
+            x, d_all, n_all = self._pairs(q)  # (B, P, 3), (B, P·K), (B, P·K, 3)
             checked = d_all.T
             m = self.num_pairs_rows
             far_needed = self.pairs > m
@@ -134,9 +135,19 @@ class RobotConstraints(nn.Module):
 
     def checked_t(self, qt: Tensor) -> Tensor:
         """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check."""
-        q = qt.T
+        return self._pairs(qt.T)[1].T
+
+    def _pairs(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """q (B, Q) -> the body points (B, P, 3), every pair's inflated distance (B, P·K) and workspace normal
+        (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
+        obstacles' tensors are unchanged (their version counters)."""
+        state = tuple((id(t), t._version) for t in (*self.workspace.parameters(), *self.workspace.buffers()) if not t.is_inference())
+        kept = self._last_pairs.get(q, state)
+        if kept is not None:
+            return kept
         rot, origin, _, _ = self.robot.frames(q)
-        return self._pair_distances(point_positions(rot, origin, self.local.to(q), self.link))[0].T
+        x = point_positions(rot, origin, self.local.to(q), self.link)
+        return self._last_pairs.put(q, (x, *self._pair_distances(x)), state)
 
     def _pair_distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Points (B, P, 3) -> every pair's inflated distance (B, P·K) and workspace normal (B, P·K, 3)."""

@@ -23,6 +23,7 @@ from casf.checks import check_points
 from casf.fields import JointLimits
 from casf.robots.body_points import cover_with_spheres
 from casf.robots.kinematics import TreeKinematics, mujoco_frames, points_and_jacobians
+from casf.robots.memo import LastAnswer
 from casf.robots.model import HINGE, HOME, kinematic_tree, load_mujoco, model_path
 
 SMALL_BATCH = 4
@@ -78,7 +79,7 @@ class Robot(nn.Module):
                                                                       torch.tensor([self.ee_index]), self.ee_moves[None])))
         self._joints = np.argsort(self._mj_model.jnt_qposadr)  # joint ids in the order of q
         self._mj_data = None
-        self._last_frames = None  # (q, frames) of the last mujoco_frames call
+        self._last_frames = LastAnswer()  # of the last mujoco_frames call
 
     @classmethod
     def load(cls, name_or_path: str | Path, **kwargs) -> Robot:
@@ -143,26 +144,20 @@ class Robot(nn.Module):
     def mujoco_frames(self, q: Tensor) -> tuple[Tensor, ...]:
         """The frames of :class:`TreeKinematics` for q (B, Q), computed by ``mj_kinematics`` one configuration at a time.
 
-        The last answer is kept and returned again for the same q (same dtype, equal values): a
-        shaper's Euler step asks for one q's frames up to three times (its rows, the escape's
-        end-effector Jacobian, and the next step's rows at the point its end-of-step check just
-        evaluated). Callers must not write into the returned tensors. Frames made under
-        ``torch.inference_mode`` are not handed out of it (autograd cannot save them).
+        The last answer is kept and returned again for the same q (:class:`casf.robots.memo.LastAnswer`).
         """
         import mujoco
 
-        last = self._last_frames
-        if (last is not None and last[0].dtype == q.dtype and last[0].shape == q.shape and torch.equal(last[0], q)
-                and (torch.is_inference_mode_enabled() or not last[0].is_inference())):
-            return last[1]
+        kept = self._last_frames.get(q)
+        if kept is not None:
+            return kept
         if self._mj_data is None:
             self._mj_data = mujoco.MjData(self._mj_model)
         q_np = q.detach().double().numpy()
         parts = [mujoco_frames(self._mj_model, self._mj_data, row, self._joints) for row in q_np]
         frames = tuple(torch.from_numpy(parts[0][i][None] if len(parts) == 1 else np.stack([p[i] for p in parts])).to(q)
                        for i in range(4))
-        self._last_frames = (q.detach().clone(), frames)
-        return frames
+        return self._last_frames.put(q, frames)
 
     def frames(self, q: Tensor) -> tuple[Tensor, ...]:
         """Body rotations (B, NB, 3, 3), origins (B, NB, 3), joint axes and anchors (B, Q, 3) for q (B, Q), unchecked.
