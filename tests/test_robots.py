@@ -317,6 +317,21 @@ def test_every_robot_method_runs_and_is_finite(panda):
     assert isinstance(cbf, CBFQP) and cbf.constraints.num_pairs_rows == panda.num_points  # one row per point
 
 
+def test_arm_speed_rows_time_calls_at_alternating_configurations(monkeypatch):
+    """`casf bench speed --arm-only`: one row per (method, batch); no timed call repeats the last q, so the
+    kinematics and distance memos never answer (a control loop's every call is at a new configuration)."""
+    from casf.bench import speed
+    from casf.robots.constraints import RobotConstraints
+
+    seen = []
+    original = RobotConstraints.rows_t
+    monkeypatch.setattr(RobotConstraints, "rows_t", lambda self, qt: seen.append(qt.clone()) or original(self, qt))
+    rows = speed.run_arm_speed(robots=("panda",), obstacles=2, batches=(1, 3), methods=("casf-barrier",), min_time=0.01)
+    assert [(r["method"], r["batch"]) for r in rows] == [("casf-barrier", 1), ("casf-barrier", 3)]
+    assert all(r["us_per_call"] > 0 and r["points"] == 105 for r in rows)
+    assert len(seen) > 4 and not any(a.shape == b.shape and torch.equal(a, b) for a, b in zip(seen, seen[1:]))
+
+
 def test_scene_json_builds_the_same_obstacles_in_mujoco_and_casf(tmp_path):
     """Tiny probe spheres around each obstacle: MuJoCo's distance plus the probe radius is the casf field's distance."""
     specs = [{"type": "sphere", "center": [0.5, 0.0, 0.5], "radius": 0.05},

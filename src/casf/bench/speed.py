@@ -8,6 +8,8 @@ at least ``min_time`` seconds after a warm-up; the median of the repeats is repo
 
 from __future__ import annotations
 
+import itertools
+
 import statistics
 import time
 from collections.abc import Callable, Iterable
@@ -161,8 +163,9 @@ def run_arm_speed(robots: Iterable[str] = ("panda",), obstacles: int = 8, batche
                     continue
                 q = (robot.home + 0.2 * torch.randn(batch, robot.dof, generator=g, dtype=torch.float64)).to(dtype)
                 v = torch.nn.functional.normalize(torch.randn(batch, robot.dof, generator=g), dim=-1).to(dtype)
-                with torch.no_grad():
-                    seconds = time_call(lambda: handler(q, v), min_time, lambda: None)
+                configurations, calls = (q, q + 1e-3), itertools.count()  # alternated: no call repeats the last q,
+                with torch.no_grad():  # so the kinematics and distance memos cannot answer (a control loop's q is new)
+                    seconds = time_call(lambda: handler(configurations[next(calls) % 2], v), min_time, lambda: None)
                 row = {"method": method, "robot": name, "dof": robot.dof, "points": robot.num_points, "obstacles": obstacles,
                        "batch": batch, "us_per_call": seconds * 1e6, "ns_per_sample": seconds * 1e9 / batch}
                 rows.append(row)

@@ -72,6 +72,7 @@ class RobotConstraints(nn.Module):
         self.register_buffer("moves", moves.clone())
         self.register_buffer("lever", lever.clone())
         self.register_buffer("offset", offset.clone())
+        self.max_lever = float(lever.max())  # a number, not a tensor read at every call (a graph break under torch.compile)
         self.points = points
         k = 0 if self.workspace is None else self.workspace.num_components
         self.pairs = local.shape[0] * k
@@ -98,7 +99,7 @@ class RobotConstraints(nn.Module):
             far_needed = self.pairs > m
             d_sel, idx = torch.topk(d_all, m + far_needed, dim=-1, largest=False, sorted=True)  # (B, M [+ 1])
             if far_needed:  # the (M+1)-th nearest pair bounds every pair that is not a row
-                far = torch.stack([d_sel[:, -1], torch.full_like(d_sel[:, -1], float(self.lever.max()))])
+                far = torch.stack([d_sel[:, -1], torch.full_like(d_sel[:, -1], self.max_lever)])
                 d_sel, idx = d_sel[:, :m], idx[:, :m]
             k = self.workspace.num_components
             point = idx // k
@@ -140,14 +141,17 @@ class RobotConstraints(nn.Module):
     def _pairs(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """q (B, Q) -> the body points (B, P, 3), every pair's inflated distance (B, P·K) and workspace normal
         (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
-        obstacles' tensors are unchanged (their version counters)."""
-        state = tuple((id(t), t._version) for t in (*self.workspace.parameters(), *self.workspace.buffers()) if not t.is_inference())
-        kept = self._last_pairs.get(q, state)
-        if kept is not None:
-            return kept
+        obstacles' tensors are unchanged (their version counters); not under torch.compile, which traces the arithmetic."""
+        compiling = torch.compiler.is_compiling()
+        if not compiling:
+            state = tuple((id(t), t._version) for t in (*self.workspace.parameters(), *self.workspace.buffers()) if not t.is_inference())
+            kept = self._last_pairs.get(q, state)
+            if kept is not None:
+                return kept
         rot, origin, _, _ = self.robot.frames(q)
         x = point_positions(rot, origin, self.local.to(q), self.link)
-        return self._last_pairs.put(q, (x, *self._pair_distances(x)), state)
+        pairs = (x, *self._pair_distances(x))
+        return pairs if compiling else self._last_pairs.put(q, pairs, state)
 
     def _pair_distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Points (B, P, 3) -> every pair's inflated distance (B, P·K) and workspace normal (B, P·K, 3)."""

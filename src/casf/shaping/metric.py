@@ -18,9 +18,10 @@ H⁻¹ = B⁻¹ − B⁻¹Mₛ (Λ + MₛᵀB⁻¹Mₛ)⁻¹ MₛᵀB⁻¹. B is
 constraints are blocked at one state (a third one gets the stiffness 1/eps: its
 inward speed is then eps·‖v‖ rather than 0).
 
-The solve runs *batch last*: v (D, B), normals (K, D, B), ρ (K, B), c (B),
+The solve takes its inputs *batch last*: v (D, B), normals (K, D, B), ρ (K, B), c (B),
 so that every operation is a contiguous pass over the batch (see
-:mod:`casf.shaping.linalg`).
+:mod:`casf.shaping.linalg`); a small eager batch (a control loop's batch of 1) is solved
+with batch-first matrix products instead, which take a third of the operations.
 """
 
 from __future__ import annotations
