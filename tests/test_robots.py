@@ -1,6 +1,7 @@
 """Robots in configuration space: kinematics against MuJoCo, body points, the pullback metric, and the
 whole-body barrier checked by MuJoCo's own distances (never casf's points)."""
 
+import itertools
 import json
 import math
 
@@ -329,7 +330,7 @@ def test_arm_speed_rows_time_calls_at_alternating_configurations(monkeypatch):
     rows = speed.run_arm_speed(robots=("panda",), obstacles=2, batches=(1, 3), methods=("casf-barrier",), min_time=0.01)
     assert [(r["method"], r["batch"]) for r in rows] == [("casf-barrier", 1), ("casf-barrier", 3)]
     assert all(r["us_per_call"] > 0 and r["points"] == 105 for r in rows)
-    assert len(seen) > 4 and not any(a.shape == b.shape and torch.equal(a, b) for a, b in zip(seen, seen[1:]))
+    assert len(seen) > 4 and not any(a.shape == b.shape and torch.equal(a, b) for a, b in itertools.pairwise(seen))
 
 
 def test_scene_json_builds_the_same_obstacles_in_mujoco_and_casf(tmp_path):
