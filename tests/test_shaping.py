@@ -193,10 +193,11 @@ def test_psd_solve_matches_lapack_and_drops_dependent_rows():
 
 
 @pytest.mark.parametrize("dim, k", [(2, 5), (3, 9), (7, 62)])
-def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k):
-    """The small-batch route (batch-first LAPACK) equals the entry-wise batch-last route, with blocked rows
-    (ρ = 1, two at once: the exact route) and a dependent blocked pair (its capacitance singular), and
-    R right-hand sides (D, R, B) equal R separate solves."""
+def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k, monkeypatch):
+    """The small-batch route (batch-first LAPACK) equals the batch-last route (LAPACK on small batches, the
+    entry-wise passes of large ones), with blocked rows (ρ = 1, two at once: the exact route) and a dependent
+    blocked pair (its capacitance singular), and R right-hand sides (D, R, B) equal R separate solves."""
+    from casf.shaping import linalg
     from casf.shaping.metric import _inverse_batch_last, _inverse_few_samples, apply_inverse_metric
 
     g = torch.Generator().manual_seed(dim)
@@ -213,6 +214,10 @@ def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k):
     assert torch.allclose(few, last, atol=1e-12)
     each = torch.stack([apply_inverse_metric(v[:, j], n, rho, c) for j in range(4)], dim=1)
     assert torch.allclose(apply_inverse_metric(v, n, rho, c), each, atol=1e-14)
+    monkeypatch.setattr(linalg, "SMALL_BATCH", 0)  # every batch "large": the entry-wise passes
+    assert torch.allclose(apply_inverse_metric(v, n, rho, c), few, atol=1e-12)
+    each = torch.stack([apply_inverse_metric(v[:, j], n, rho, c) for j in range(4)], dim=1)
+    assert torch.allclose(each, few, atol=1e-12)
     for row in (0, 1):  # blocked: no motion against the rows' normals where both are blocked
         assert ((n[row].unsqueeze(1) * few).sum(0)[:, 3:].abs() < 1e-12).all()
 
