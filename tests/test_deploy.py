@@ -172,6 +172,17 @@ def test_finished_after_max_steps_with_servoj_arguments():
     assert np.all(np.diff(result.measured[:, 0]) > 0)  # the arm moved toward the goal
 
 
+def test_work_per_period_is_logged_and_overruns_counted():
+    """A clock read at each period's start and after its servoJ: 2, 12 and 3 ms of work in 8 ms periods."""
+    ticks = iter([0.0, 0.002, 1.0, 1.012, 2.0, 2.003])
+    ctl, rtde, policy, sim = make(max_steps=3)  # 125 Hz: dt = 8 ms
+    ctl.clock = lambda: next(ticks)
+    result = ctl.run()
+    assert result.compute_seconds == pytest.approx([0.002, 0.012, 0.003]) and result.period == pytest.approx(0.008)
+    assert result.overruns == 1
+    assert "work per period mean 5.7 ms, worst 12.0 ms, 1 of 3 over the 8 ms period" in result.message
+
+
 def test_policy_gets_measured_joints_in_float32_without_grad():
     ctl, _, policy, _ = make(max_steps=5)
     result = ctl.run()

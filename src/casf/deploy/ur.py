@@ -10,6 +10,10 @@ One control period of dt = 1 / rate_hz (the ur_rtde servo loop)::
     control.servoJ(a, 0, 0, dt, lookahead_time, gain)
     control.waitPeriod(t0)
 
+The time from the period's start to servoJ's return is logged per period (``RunResult.compute_seconds``):
+a period whose work outlasts dt sends its target late (``RunResult.overruns``, and the run's message says
+how many, the mean and the worst).
+
 Every stop (the step budget spent, a failed check, an exception from the interface,
 Ctrl-C) ends in ``servoStop`` — in a ``finally``, so also when the policy raises —
 and, unless disabled, ``stopScript``; the run returns a :class:`RunResult` saying why.
@@ -24,8 +28,9 @@ Example, against the simulated interface of :mod:`casf.deploy.sim_rtde`::
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any
 
@@ -116,6 +121,13 @@ class RunResult:
     message: str
     commanded: np.ndarray
     measured: np.ndarray
+    compute_seconds: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (steps,): period start to servoJ's return
+    period: float = math.inf  # dt [s]
+
+    @property
+    def overruns(self) -> int:
+        """Periods whose work (reading, policy, handler, checks, servoJ) took longer than dt."""
+        return int((self.compute_seconds > self.period).sum())
 
 
 class _Stop(Exception):
@@ -138,24 +150,28 @@ class StreamingController:
         observe: maps the measured joints (Q,) to the policy's observation (O,), e.g. appending
             object positions.
         settings: rate, servoJ parameters, limits, step budget.
+        clock: seconds, for the per-period compute times (default ``time.perf_counter``).
     """
 
     def __init__(
-        self, policy: Any, handler: Any, control: Any, receive: Any, observe: Callable[[np.ndarray], np.ndarray], settings: ServoSettings
+        self, policy: Any, handler: Any, control: Any, receive: Any, observe: Callable[[np.ndarray], np.ndarray], settings: ServoSettings,
+        clock: Callable[[], float] = time.perf_counter,
     ):
         self.policy, self.handler = policy, handler
         self.control, self.receive = control, receive
         self.observe, self.settings = observe, settings
+        self.clock = clock
 
     def run(self) -> RunResult:
         """Reset the policy, servo until a stop, always servoStop; the :class:`RunResult`."""
         commanded: list[np.ndarray] = []
         measured: list[np.ndarray] = []
+        compute: list[float] = []
         self.policy.reset()
         try:
-            self._loop(commanded, measured)
+            self._loop(commanded, measured, compute)
             reason = StopReason.FINISHED
-            message = f"finished: {len(commanded)} steps at {self.settings.rate_hz:g} Hz"
+            message = f"{len(commanded)} steps at {self.settings.rate_hz:g} Hz"
         except _Stop as stop:
             reason, message = stop.reason, stop.message
         except KeyboardInterrupt:
@@ -163,21 +179,30 @@ class StreamingController:
         finally:
             shutdown_failures = self._shutdown()
         q_dim = len(self.settings.velocity_limits)
-        return RunResult(
+        result = RunResult(
             reason,
             len(commanded),
-            message + shutdown_failures,
+            message,
             np.asarray(commanded, dtype=np.float64).reshape(-1, q_dim),
             np.asarray(measured, dtype=np.float64).reshape(-1, q_dim),
+            np.asarray(compute, dtype=np.float64),
+            self.settings.period,
         )
+        if compute:
+            result.message += (f"; work per period mean {1e3 * result.compute_seconds.mean():.1f} ms, worst "
+                               f"{1e3 * result.compute_seconds.max():.1f} ms, {result.overruns} of {len(compute)} over the "
+                               f"{1e3 * result.period:g} ms period")
+        result.message += shutdown_failures
+        return result
 
-    def _loop(self, commanded: list[np.ndarray], measured: list[np.ndarray]) -> None:
+    def _loop(self, commanded: list[np.ndarray], measured: list[np.ndarray], compute: list[float]) -> None:
         """Servo for max_steps periods, appending to the logs; raises _Stop on a failed check."""
         s, ctl = self.settings, self.control
         dt = s.period
         previous = None
         for step in range(s.max_steps):
             t_start = self._io(ctl.initPeriod)
+            began = self.clock()
             self._check_safety(step)
             q = self._read_q(step)
             measured.append(q)
@@ -187,6 +212,7 @@ class StreamingController:
                 raise _Stop(
                     StopReason.PROGRAM_STOPPED, f"stopped at step {step}: the controller refused servoJ (control script not running)"
                 )
+            compute.append(self.clock() - began)
             commanded.append(action)
             previous = action
             self._io(ctl.waitPeriod, t_start)
