@@ -222,6 +222,18 @@ def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k, m
         assert ((n[row].unsqueeze(1) * few).sum(0)[:, 3:].abs() < 1e-12).all()
 
 
+def test_speed_benchmark_rows_cover_every_handler_and_batch():
+    """`casf bench speed`: one row per (handler, D, K, batch), the per-sample daqp loop only up to its batch cap."""
+    from casf.bench.speed import format_table, handlers, run_speed
+
+    rows = run_speed(dims=(2,), constraints=(3,), batches=(1, 8), min_time=0.002, max_loop_batch=1)
+    names = list(handlers(Sphere(torch.zeros(3, 2, dtype=F64), 0.2), 3, compile=False))
+    expected = [(n, b) for n in names for b in (1, 8) if not (n == "cbf-qp-daqp-loop" and b > 1)]
+    assert [(r["method"], r["batch"]) for r in rows] == expected
+    assert all(r["us_per_call"] > 0 and r["ns_per_sample"] == pytest.approx(1e3 * r["us_per_call"] / r["batch"]) for r in rows)
+    assert "casf-barrier" in format_table(rows)
+
+
 def test_bad_input_errors():
     shaper = CASF(Sphere([0.0, 0.0], 0.5))
     with pytest.raises(ValueError, match="same shape"):
