@@ -178,6 +178,33 @@ def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
         assert Stalling.calls == 2 * budget
 
 
+def test_a_held_sample_ends_the_euler_step_at_once_and_a_moving_one_does_not():
+    """h = 0 at an unchanged state would repeat exactly: one call per integration step, not max_substeps; with a
+    second sample that still moves, the passes go on (and the held one stays put)."""
+    policy = trained(tiny_config(steps=20))[1].policy
+
+    class Holding(ConstraintHandler):
+        calls = 0
+        moving = torch.tensor([False, False])
+
+        def _shape(self, x, v):
+            return v
+
+        def euler_step(self, x, v, dt):
+            Holding.calls += 1
+            h = torch.where(Holding.moving, 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1]), torch.zeros(x.shape[:-1], dtype=x.dtype))
+            return x + h[..., None] * v, h
+
+    obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)
+    policy.config.integrator, policy.config.steps_per_action = "euler", 1
+    policy.max_substeps = 4
+    list(policy.stream(obs, start, Holding(), horizon=2))
+    assert Holding.calls == 2
+    Holding.calls, Holding.moving = 0, torch.tensor([True, False])
+    streamed = policy.predict(obs, start, Holding(), horizon=2)
+    assert Holding.calls == 2 * 4 and torch.equal(streamed[1], start[1].expand(2, -1))
+
+
 def test_a_float32_network_drives_a_float64_integration():
     policy = trained(tiny_config(steps=20))[1].policy.float()
     obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]], dtype=F64), torch.tensor([[0.13, 0.0]], dtype=F64)

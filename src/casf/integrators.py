@@ -68,7 +68,10 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     time (masks, no loop over samples): a sample next to a constraint takes short steps without
     shortening anybody else's. A handler without a discrete-time guarantee takes h = dt: one
     pass, the plain Euler step. After ``max_substeps`` passes a sample still short of dt keeps
-    its state for the rest of the step (a stall is safe; it is not expected in practice).
+    its state for the rest of the step (a stall is safe). A pass in which every sample either
+    took h = 0 or has no time left ends the step at once: every later pass would see the same
+    states and times and repeat it exactly (a blocked arm held by the barrier: on the UR5e saw,
+    about half the control steps that reach the budget).
     """
     remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
     t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
@@ -76,6 +79,6 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     for _ in range(max_substeps):
         a, h = handler.euler_step(a, f(a, t), remaining)
         remaining, t = remaining - h, t + h
-        if bool((remaining <= done).all()):
+        if bool((remaining <= done).all()) or bool(((h == 0) | (remaining <= 0)).all()):
             break
     return a
