@@ -46,7 +46,7 @@ def solve_psd(A: Tensor, rhs: Tensor) -> Tensor:
     """
     if small_batch(A):
         return solve_psd_first(A.permute(2, 0, 1), rhs.permute(2, 0, 1)).permute(1, 2, 0)
-    return torch.stack(solve_psd_entries([[A[i, j] for j in range(i + 1)] for i in range(A.shape[0])], list(rhs.unbind(0))))
+    return _solve_batch_last(A, rhs)
 
 
 def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
@@ -58,9 +58,12 @@ def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
     factor, info = torch.linalg.cholesky_ex(A)
     if not bool(info.any()):
         return torch.cholesky_solve(rhs, factor)
-    n = A.shape[-1]
-    at, bt = A.permute(1, 2, 0), rhs.permute(1, 2, 0)
-    return torch.stack(solve_psd_entries([[at[i, j] for j in range(i + 1)] for i in range(n)], list(bt.unbind(0)))).permute(2, 0, 1)
+    return _solve_batch_last(A.permute(1, 2, 0), rhs.permute(1, 2, 0)).permute(2, 0, 1)
+
+
+def _solve_batch_last(A: Tensor, rhs: Tensor) -> Tensor:
+    """:func:`solve_psd_entries` on batch-last tensors A (n, n, B), rhs (n, r, B) -> (n, r, B)."""
+    return torch.stack(solve_psd_entries([[A[i, j] for j in range(i + 1)] for i in range(A.shape[0])], list(rhs.unbind(0))))
 
 
 def solve_psd_entries(a: Entries, b: list[Tensor]) -> list[Tensor]:
