@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from casf.arm.avoidability import TOLERANCE, avoidable_placements, hand_path_deviation
 from casf.arm.demos import PERTURBED_RAMP, PERTURBED_TIME, command_noise, expert_plans, generate_demos, load_demos, save_demos
 from casf.arm.policy import REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS, arm_config, load_arm_policy, train_arm
 from casf.arm.scenarios import EE_CLEAR, place_obstacles
@@ -114,6 +115,34 @@ def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(pan
     assert ((plan_ee - torch.tensor(ee_placed[0]["center"], dtype=torch.float64)).norm(dim=-1) < ee_placed[0]["radius"]).any()
 
 
+def test_the_avoidability_oracle_clears_a_panda_body_obstacle_and_not_one_on_the_hands_path(panda):
+    seeds, placed = episode_seeds(panda, "pillar", "body", 1)
+    ee_placed = place_obstacles(panda, "pillar", "ee", seeds)
+    _, plans = expert_plans(panda, "pillar", seeds * 2)
+    obstacles = placed + ee_placed
+    centres = torch.tensor([o[0]["center"] for o in obstacles], dtype=torch.float64)
+    radii = torch.tensor([o[0]["radius"] for o in obstacles], dtype=torch.float64)
+    deviation, clearance, path = hand_path_deviation(panda, torch.from_numpy(np.stack(plans)), centres, radii)
+    assert deviation[0] <= TOLERANCE < deviation[1]  # a link can step aside; the hand cannot pass through its own obstacle
+    assert (clearance >= 0).all()
+    assert MujocoScene(panda, placed[0]).clearance(path[0].numpy()).min() > 0  # MuJoCo agrees: the oracle's arm is clear
+    assert MujocoScene(panda, placed[0]).clearance(plans[0]).min() < 0  # and the expert's was not
+    assert avoidable_placements(panda, plans, [placed[0], ee_placed[0]]) == [True, False]
+    assert avoidable_placements(panda, plans, [[], placed[0] * 2]) == [None, None]  # no sphere, or several: not judged
+    with pytest.raises(ValueError, match="one sphere per plan"):
+        hand_path_deviation(panda, torch.from_numpy(np.stack(plans)), centres[:1], radii[:1])
+    with pytest.raises(ValueError, match="one plan per placement"):
+        avoidable_placements(panda, plans, placed)
+
+
+def test_body_avoidable_keeps_the_body_obstacles_that_the_ur5e_can_avoid(ur5e):
+    seeds = list(range(100_000, 100_006))
+    body = place_obstacles(ur5e, "pillar", "body", seeds)
+    avoid = place_obstacles(ur5e, "pillar", "body-avoidable", seeds)
+    assert all(a is None or a == b for a, b in zip(avoid, body))  # the same obstacle where it is kept
+    assert [s for s, a in zip(seeds, avoid) if a is not None] == [100_005]  # the upper arm cannot dodge the others
+
+
 def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(panda, tiny_policy, tmp_path):
     policy = load_arm_policy(tiny_policy[0], "panda", "hammer")
     assert (policy.config.steps_per_action, policy.max_substeps) == (REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS) == (1, 4)
@@ -128,6 +157,8 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
         assert row["success_ci95"][0] <= row["success_rate"] <= row["success_ci95"][1]
         assert row["collision_ci95"][0] <= row["collision_rate"] <= row["collision_ci95"][1]
         assert row["per_episode"]["seed"] == runs.seeds and row["per_episode"]["collision"] == [row["collision_rate"] == 1.0]
+        assert row["per_episode"]["avoidable"] == [row["avoidable_rate"] == 1.0]  # the oracle's verdict on the obstacle
+        assert row["success_rate_avoidable"] == (row["success_rate"] if row["avoidable_rate"] == 1.0 else None)
     pairs = paired_comparisons(rows)
     assert [(p["method"], p["against"]) for p in pairs] == [("casf-barrier", b) for b in ("reference", "none", "cbf")]
     for p in pairs:

@@ -70,14 +70,15 @@ def cmd_bench_arm(args) -> None:
     if args.plots or args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
     from casf.arm.policy import load_arm_policy
+    from casf.arm.scenarios import SCENARIOS
     from casf.bench.arm import format_table, paired_comparisons, run_arm, save_trajectories
     from casf.bench.report import write_report
     from casf.eval.stats import format_paired
     from casf.methods import ROBOT_METHODS
 
     robot, task = _robot(args.robot), _task(args.task)
-    if args.scenario not in ("free", "ee", "body") and not Path(args.scenario).is_file():
-        raise ValueError(f"unknown scenario {args.scenario!r}: free, ee, body, or a scene JSON file")
+    if args.scenario not in SCENARIOS and not Path(args.scenario).is_file():
+        raise ValueError(f"unknown scenario {args.scenario!r}: {', '.join(SCENARIOS)}, or a scene JSON file")
     methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
     unknown = [m for m in methods if m not in ROBOT_METHODS]
     if unknown:
@@ -182,7 +183,8 @@ def add_arm_commands(sub, bench, train) -> None:
     arm = bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
     _robot_and_task(arm)
     arm.add_argument("--policy", required=True, help="from `casf train arm` (folder or .safetensors)")
-    arm.add_argument("--scenario", default="body", help="free, ee, body, or a scene JSON file")
+    arm.add_argument("--scenario", default="body", help="free, ee, body, body-avoidable (the body placements an arm can "
+                     "avoid with its hand on the expert's path), or a scene JSON file")
     arm.add_argument("--episodes", type=int, default=50)
     arm.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
     arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")

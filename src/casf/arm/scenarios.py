@@ -6,6 +6,11 @@
            joint path, at least EE_CLEAR from every point of the end-effector's path: a filter that
            watches the end-effector alone never feels it (w < 0.01 at κ = 100 beyond 21.5 cm), while
            the arm, if it follows the demonstrated motion, runs into it
+    body-avoidable
+           the body placements that an arm can avoid while its hand stays on the expert's path
+           (:mod:`casf.arm.avoidability`'s oracle: within 2 cm of it, 1 cm clear); the other seeds admit
+           none. The same obstacle as ``body`` on every seed it keeps: a whole-body shaper can
+           complete these, while on the rest only a different hand path would do
     FILE   a scene JSON {"obstacles": [...]} (world metres), the same for every episode
 
 Placements are drawn from the episode's seed (and the expert plan of that seed), so episode i
@@ -20,12 +25,14 @@ import math
 import numpy as np
 import torch
 
+from casf.arm.avoidability import avoidable_placements
 from casf.arm.demos import expert_plans
 from casf.robots import Robot
 from casf.robots.body_points import SurfacePoints, sample_surface_points
 from casf.robots.scene import load_obstacles
 
-SCENARIOS = ("free", "ee", "body")
+SCENARIOS = ("free", "ee", "body", "body-avoidable")
+PLACEMENT_KEY = {"free": 0, "ee": 1, "body": 2, "body-avoidable": 2}  # the rng stream: body-avoidable draws body's
 SWEEP_LINKS = {"panda": ("link3", "link4", "link5"), "ur5e": ("upper_arm_link", "forearm_link", "wrist_1_link")}
 EE_CLEAR = math.sqrt(math.log(100.0) / 100.0)  # m: w(d) = exp(−κ d²) < 0.01 at the default κ = 100
 START_CLEAR = 0.03  # m between the obstacle and the arm's start
@@ -56,15 +63,19 @@ def place_obstacles(robot: Robot, task: str, scenario: str, seeds: list[int]) ->
     """The obstacles of ``scenario`` (a name or a scene file) for the episodes with these seeds.
 
     None for a seed that admits no placement ("body": no link point of the expert's path is
-    EE_CLEAR from its end-effector path); the benchmark skips such seeds under every method alike.
+    EE_CLEAR from its end-effector path; "body-avoidable": nor one the oracle avoids); the benchmark
+    skips such seeds under every method alike.
     """
     if scenario not in SCENARIOS:
         return [load_obstacles(scenario)] * len(seeds)
     if scenario == "free":
         return [[] for _ in seeds]
     _, plans = expert_plans(robot, task, list(seeds))
-    return [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([SCENARIOS.index(scenario), seed]))
-            for plan, seed in zip(plans, seeds)]
+    placed = [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([PLACEMENT_KEY[scenario], seed]))
+              for plan, seed in zip(plans, seeds)]
+    if scenario != "body-avoidable":
+        return placed
+    return [p if ok else None for p, ok in zip(placed, avoidable_placements(robot, plans, placed))]
 
 
 def _place(robot: Robot, scenario: str, q: torch.Tensor, rng: np.random.Generator) -> list[dict] | None:

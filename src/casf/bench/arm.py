@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from casf.arm.demos import DT, start_configuration, task_origin
+from casf.arm.avoidability import avoidable_placements
+from casf.arm.demos import DT, expert_plans, start_configuration, task_origin
 from casf.arm.episode import EpisodeResult, run_episode
 from casf.arm.handlers import arm_handler, method_params
 from casf.arm.scenarios import place_obstacles
@@ -117,15 +118,25 @@ PAIRED_KEYS = ("success", "collision")
 BASELINES = ("reference", "none", "ee-casf", "projection", "cbf")
 
 
-def summarise(rows: list[dict], seeds: Sequence[int]) -> dict:
+def summarise(rows: list[dict], seeds: Sequence[int], avoidable: Sequence[bool | None] | None = None) -> dict:
     """The benchmark's columns over episodes, the success and collision rates' 95 % Wilson intervals, and
-    the per-episode success and collision (``per_episode``: lists over the seeds, for paired comparisons)."""
+    the per-episode success and collision (``per_episode``: lists over the seeds, for paired comparisons).
+
+    ``avoidable``: per episode the oracle's verdict on its obstacle (:mod:`casf.arm.avoidability`; None where
+    it has none); then also ``avoidable_rate`` and the success rate over the avoidable episodes alone.
+    """
     def mean(key):
         values = [r[key] for r in rows if np.isfinite(r[key])]
         return float(np.mean(values)) if values else float("nan")
 
     flags = {key: [bool(r[key]) for r in rows] for key in PAIRED_KEYS}
-    return {"episodes": len(rows), "collision_rate": mean("collision"),
+    judged = {}
+    if avoidable is not None and all(a is not None for a in avoidable):
+        kept = [r["success"] for r, a in zip(rows, avoidable) if a]
+        judged = {"avoidable_rate": float(np.mean(avoidable)),
+                  "success_rate_avoidable": float(np.mean(kept)) if kept else None}
+        flags["avoidable"] = [bool(a) for a in avoidable]
+    return {"episodes": len(rows), "collision_rate": mean("collision"), **judged,
             "collision_ci95": list(stats.wilson_interval(sum(flags["collision"]), len(rows))),
             "success_ci95": list(stats.wilson_interval(sum(flags["success"]), len(rows))),
             "per_episode": {"seed": list(seeds), **flags},
@@ -143,25 +154,35 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     """The benchmark rows (the unobstructed reference first, then one per method) and every episode;
     ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK)."""
     seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
+    avoidable = avoidable_placements(robot, expert_plans(robot, task, seeds)[1], obstacles)
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
-    free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference], seeds)
+    free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference], seeds, avoidable)
     rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0}]
-    log(f"unobstructed reference: success {free['success_rate']:.2f} over {len(seeds)} episodes")
+    log(f"unobstructed reference: success {free['success_rate']:.2f} over {len(seeds)} episodes" + _avoidable_note(free))
     results = {}
     for method in methods:
         began = time.perf_counter()
         results[method] = run_method(robot, task, policy, method, seeds, obstacles, steps, margin, progress, track)
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
-        row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds),
+        row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds, avoidable),
                "margin": margin if method != "none" else 0.0,
                "params": method_params(robot.name, task, method, track), "seconds": time.perf_counter() - began}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
-            f"step {row['step_ms']:.1f} ms (worst {row['step_ms_max']:.0f} ms; {row['seconds']:.0f} s)")
+            f"step {row['step_ms']:.1f} ms (worst {row['step_ms_max']:.0f} ms; {row['seconds']:.0f} s)" + _avoidable_note(row))
     return rows, ArmEpisodes(seeds, obstacles, results, reference)
+
+
+def _avoidable_note(row: dict) -> str:
+    """", avoidable 11 of 50: success 0.91" where the oracle judged every episode's obstacle, else ""."""
+    if "avoidable_rate" not in row:
+        return ""
+    count = sum(row["per_episode"]["avoidable"])
+    rate = row["success_rate_avoidable"]
+    return f"; avoidable {count} of {row['episodes']}" + ("" if rate is None else f": success {rate:.2f}")
 
 
 def paired_comparisons(rows: list[dict]) -> list[dict]:
@@ -173,12 +194,19 @@ def paired_comparisons(rows: list[dict]) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [("| robot | task | scenario | method | collision rate | max penetration (mm) | min clearance (mm) | success | "
-              "EE path (m) | deviation (m) | joint RMS (rad) | limit violations | step (ms) |"),
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    """The rows as a Markdown table; with a column of the success over the avoidable episodes where the oracle judged them."""
+    judged = any("avoidable_rate" in r for r in rows)
+    extra = " success where avoidable |" if judged else ""
+    lines = [("| robot | task | scenario | method | collision rate | max penetration (mm) | min clearance (mm) | success |"
+              f"{extra} EE path (m) | deviation (m) | joint RMS (rad) | limit violations | step (ms) |"),
+             "| --- " * (13 + judged) + "|"]
     for r in rows:
+        avoid = ""
+        if judged:
+            rate = r.get("success_rate_avoidable")
+            avoid = f" {rate:.2f} ({sum(r['per_episode']['avoidable'])}) |" if rate is not None else " – |"
         lines.append(f"| {r['robot']} | {r['task']} | {r['scenario']} | {r['method']} | {r['collision_rate']:.2f} | "
-                     f"{1000 * r['max_penetration']:.1f} | {1000 * r['min_clearance']:.1f} | {r['success_rate']:.2f} | "
+                     f"{1000 * r['max_penetration']:.1f} | {1000 * r['min_clearance']:.1f} | {r['success_rate']:.2f} |{avoid} "
                      f"{r['path_length']:.2f} | {r['deviation']:.3f} | {r['joint_rms']:.3f} | {r['joint_limit_violations']} | "
                      f"{r['step_ms']:.1f} |")
     return "\n".join(lines)
