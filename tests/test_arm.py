@@ -141,6 +141,8 @@ def test_body_avoidable_keeps_the_body_obstacles_that_the_ur5e_can_avoid(ur5e):
     avoid = place_obstacles(ur5e, "pillar", "body-avoidable", seeds)
     assert all(a is None or a == b for a, b in zip(avoid, body))  # the same obstacle where it is kept
     assert [s for s, a in zip(seeds, avoid) if a is not None] == [100_005]  # the upper arm cannot dodge the others
+    with pytest.raises(ValueError, match="only 1 of the 6 seeds from 100000 admit a 'body-avoidable' placement"):
+        episode_seeds(ur5e, "pillar", "body-avoidable", 2, max_seeds=6)
 
 
 def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(panda, tiny_policy, tmp_path):

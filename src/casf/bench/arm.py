@@ -52,7 +52,8 @@ def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_see
     seeds, obstacles, seed = [], [], first_seed
     while len(seeds) < episodes:
         if seed - first_seed >= max_seeds:
-            raise RuntimeError(f"only {len(seeds)} of {max_seeds} seeds admit a {scenario!r} placement for {task!r} on {robot.name}")
+            raise ValueError(f"only {len(seeds)} of the {max_seeds} seeds from {first_seed} admit a {scenario!r} placement "
+                             f"for {task!r} on {robot.name}: ask for at most {len(seeds)} episodes")
         batch = list(range(seed, seed + episodes))
         for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
             if placed is not None and len(seeds) < episodes:
