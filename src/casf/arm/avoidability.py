@@ -12,9 +12,11 @@ q*(0) it tracks the plan's hand path x*(t), at every control step a few iteratio
                (d_i = ‖x_i − c‖ − ρ − r_i, g_i = J_iᵀ n_i, n_i = (x_i − c) / ‖x_i − c‖)
                q_lo <= q + δq <= q_hi,   |δq_j| <= s
 
-(a CBF-style rate γ on each sphere's clearance above the margin m, a step bound s) — the whole
-arm knows the hand's future path exactly, so what it cannot do, no shaper that keeps the hand on
-the path can do either. The obstacle is *avoidable* if the hand stays within ``tolerance`` of
+(a CBF-style rate γ on each sphere's clearance above the margin m, a step bound s). It is a local
+controller too, one QP per step, but one given the exact hand path and a hard clearance row: where
+it fails, a shaper that only sees the policy's velocity has little hope of keeping the hand on the
+path (evidence, not a proof: trajectory optimisation over the whole joint path with restarts agreed
+on the seeds it was tried on, README). The obstacle is *avoidable* if the hand stays within ``tolerance`` of
 x*(t) at every step (the QP keeps the clearance). The QP is solved in whitened variables
 u = Lᵀ δq (P = L Lᵀ), where it is the closest point to v = −L⁻¹ c under half-spaces, by
 :func:`casf.baselines.halfspace_qp.solve_halfspace_qp` (closed form for one active row, daqp
