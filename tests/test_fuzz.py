@@ -215,6 +215,8 @@ def robot_handlers():
     handlers = {name: make_handler(name, fields, robot=robot) for name in ROBOT_METHODS}
     handlers["casf-directional, escape"] = make_handler("casf-directional", fields, robot=robot, escape=6.0)
     handlers["casf-barrier, escape, tracking"] = make_handler("casf-barrier", fields, robot=robot, escape=6.0, track=1.0)
+    handlers["casf-directional, anticipated escape, tracking"] = make_handler("casf-directional", fields, robot=robot, escape=6.0,
+                                                                             anticipate=0.6, track=1.0)
     return robot, handlers
 
 

@@ -184,7 +184,8 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     ee_clearance = (panda.ee_point(q) - target).norm(dim=-1) - 0.06
     assert len(q) > 100 and ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees it
     results = {}
-    variants = {"escape": {"escape": 6.0}, "tracking": {"escape": 6.0, "track": 1.0}}
+    variants = {"escape": {"escape": 6.0}, "tracking": {"escape": 6.0, "track": 1.0},
+                "anticipation": {"escape": 6.0, "anticipate": 0.6, "track": 1.0}}
     for name, params in (("none", {}), ("ee-casf", {}), ("casf-barrier", {}), *variants.items()):
         shaper = make_handler("casf-barrier" if name in variants else name, scene_fields(specs), robot=panda, **params)
         lowest = np.full(len(q), np.inf)
@@ -196,6 +197,7 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["casf-barrier"] > 0).all(), results["casf-barrier"].min()
     assert (results["escape"] > 0).all(), results["escape"].min()  # the null-space escape keeps the guarantee
     assert (results["tracking"] > 0).all(), results["tracking"].min()  # and so does the hand tracking
+    assert (results["anticipation"] > 0).all(), results["anticipation"].min()  # and the anticipated escape
 
 
 def stalled_elbow(panda):
@@ -216,6 +218,30 @@ def stalled_elbow(panda):
     nearest = d.argmin()
     normal = (x[0, sel][nearest] - target) / d[nearest]
     return fields, q, push / push.norm(), lambda u: -float(normal @ (jac[0, sel][nearest] @ u[0]))
+
+
+def test_anticipation_moves_an_approaching_link_aside_in_the_null_space_before_the_brake(panda):
+    """A point driven at a sphere 8 cm away: the late brake (α0 = 0.01) barely acts and the escape alone
+    barely pushes; with anticipation the arm moves aside, the hand's velocity no more changed than without."""
+    q = panda.home[None] + 0.0
+    x, jac = panda.points_and_jacobians(q)
+    towards = torch.tensor([0.0, 1.0, 0.0], dtype=F64)
+    centre = x[0, 50] + (0.08 + float(panda.point_radius[50]) + 0.05) * towards
+    fields = [Sphere(centre.tolist(), 0.05)]
+    v = (jac[0, 50].T @ towards)[None]
+    v = v / v.norm()
+    _, j_ee = panda.ee_point_and_jacobian(q)
+    hand_change, moved = {}, {}
+    for eta in (0.0, 0.6):
+        u = make_handler("casf-directional", fields, robot=panda, escape=6.0, anticipate=eta, alpha=0.01, limits=False)(q, v)
+        moved[eta] = float((u - v).norm())
+        hand_change[eta] = float((j_ee[0] @ (u - v)[0]).norm())
+    assert moved[0.0] < 0.15 and moved[0.6] > 0.3  # anticipation moves the arm while the link is still 8 cm away
+    assert hand_change[0.6] <= hand_change[0.0] + 0.01  # in the hand's null space
+    with pytest.raises(ValueError, match="needs escape"):
+        make_handler("casf-barrier", fields, robot=panda, anticipate=0.5)
+    with pytest.raises(ValueError, match="anticipate must be >= 0"):
+        make_handler("casf-barrier", fields, robot=panda, escape=6.0, anticipate=-1.0)
 
 
 def test_the_null_space_escape_frees_a_stalled_arm_and_the_blocked_point_still_does_not_approach(panda):
@@ -271,7 +297,7 @@ def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_argumen
     v = torch.randn(16, robot.dof, generator=torch.Generator().manual_seed(6), dtype=F64)
     far = [Sphere([25.0, 25.0, 25.0], 0.1)]
     for track in (0.0, 0.5, 1.0):
-        assert torch.allclose(PullbackCASF(robot, far, limits=False, escape=6.0, track=track)(q, v), v, atol=1e-12)
+        assert torch.allclose(PullbackCASF(robot, far, limits=False, escape=6.0, anticipate=0.6, track=track)(q, v), v, atol=1e-12)
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="track must be in"):
             PullbackCASF(robot, far, track=bad)

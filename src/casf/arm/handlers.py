@@ -23,7 +23,13 @@ from casf.robots.scene import scene_fields
 #   (22; τ = 0.25: 18 / 19, 0.5: 17 / 18): on the pillar the goal is reached only when the hand leaves the demonstrated path.
 #   UR5e: hammer 1 / 1 → 0 / 1 (24), pillar 0 / 0 → 0 / 0 (23), saw 3 / 5 → 2 / 5 (20), shelf 6 / 8 → 7 / 9 (24): 24 → 24
 #   over the four, no gain (its body obstacles need another hand path), so off (it costs a metric solve).
+# Anticipation (PullbackCASF's ``anticipate`` η: the escape starts while a link approaches, at η × its influence),
+# chosen the same way (seeds 200,000+, 24 episodes, successes η = 0 → 0.6; Panda body, UR5e body-avoidable):
+#   Panda barrier: saw 6 → 18, shelf 8 → 9, hammer 23 → 23, pillar 18 → 16;
+#   Panda directional: saw 23 → 23, shelf 12 → 15 (of 32), hammer 24 → 23, pillar 21 → 17;
+#   UR5e barrier: saw 12 → 18, shelf 13 → 22. So on the saw and the shelf, both robots.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
+ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
 ESCAPE = 6.0
 
@@ -34,7 +40,7 @@ def method_params(robot: str, task: str, method: str, track: float | None = None
     if method not in ("casf-barrier", "casf-directional"):
         return {}
     chosen = TRACK.get(robot, {}).get(task, 0.0) if track is None else float(track)
-    return {"escape": ESCAPE, "alpha": BARRIER_ALPHA[task], "track": chosen}
+    return {"escape": ESCAPE, "anticipate": ANTICIPATE[task], "alpha": BARRIER_ALPHA[task], "track": chosen}
 
 
 def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float,

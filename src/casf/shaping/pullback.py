@@ -39,6 +39,15 @@ task successes 3/24 without it, 17/24 (barrier and directional) with γ = 6, no 
 (Added after M⁻¹ instead, the push ran into other rows unbraked and the Euler steps collapsed:
 147 sub-steps per control step.)
 
+Anticipation (``anticipate`` = η >= 0, with the escape). ρ is near 0 until a link is nearly at its
+margin (the barrier brakes late), so the escape starts where the arm may already be caught in a
+posture from which the hand cannot go on: on the Panda shelf task the forearm reached the margin
+where the hand velocity the policy asked needed 5 rad/s of joint speed. With anticipation the
+escape's blocking of each workspace row is max(ρ_ik, η w_ik g_ik), w the row's Gaussian influence
+exp(−κ d²) and g its approach gate (directional mode; 1 otherwise): the link is moved aside in
+the null space while it approaches, long before the metric brakes it. It changes only the
+nominal, as the escape does.
+
 Hand tracking (``track`` = τ ∈ [0, 1], beyond the paper). What M⁻¹ (and the escape) take away from
 the end-effector's velocity, r = τ J_ee (v − M⁻¹ v'), v' the nominal so far, is given back through
 the joints the metric leaves free: with A = J_ee M⁻¹ (3 × Q),
@@ -88,6 +97,8 @@ class PullbackCASF(CASF):
         pullback: ``"normal"`` (default: only the normal term is pulled back) or ``"full"`` (the
             paper's J_iᵀ M_x,i J_i with its identity; not with ``directional``).
         escape: γ >= 0, the null-space escape speed as a fraction of ‖v‖ (module docstring; 0: off, the paper's form).
+        anticipate: η >= 0, how far ahead the escape starts: each row's blocking is max(ρ, η w g) (module
+            docstring; 0: at ρ alone).
         track: τ ∈ [0, 1], the fraction of the end-effector velocity lost to the metric that the other joints
             give back (module docstring; 0: off).
     """
@@ -95,7 +106,7 @@ class PullbackCASF(CASF):
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
-                 pullback: str = "normal", escape: float = 0.0, track: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
+                 pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
                  tangent_floor: float = 0.25, compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
@@ -129,11 +140,16 @@ class PullbackCASF(CASF):
             raise ValueError(f"escape must be >= 0, got {escape}")
         if escape and points == "ee":
             raise ValueError("escape moves the body in the end-effector's null space: not with points='ee'")
+        if not anticipate >= 0.0:
+            raise ValueError(f"anticipate must be >= 0, got {anticipate}")
+        if anticipate and not escape:
+            raise ValueError("anticipate starts the null-space escape earlier: it needs escape > 0")
         if not 0.0 <= track <= 1.0:
             raise ValueError(f"track must be in [0, 1], got {track}")
         if track and points == "ee":
             raise ValueError("track moves the body to keep the end-effector's velocity: not with points='ee'")
         self.escape = float(escape)
+        self.anticipate = float(anticipate)
         self.track = float(track)
         self.num_pair_rows = pairs
 
@@ -145,7 +161,13 @@ class PullbackCASF(CASF):
         _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
         policy_v = vt
         if self.escape:
-            vt = vt + self._escape_t(vt, jac, rows.n[: self.num_pair_rows], rho[: self.num_pair_rows])
+            pairs = self.num_pair_rows
+            blocked = rho[:pairs]
+            if self.anticipate:  # the escape while a link approaches, before the metric brakes it
+                near = terms.influence[:pairs]
+                gate = self._gate(rows, vt)
+                blocked = torch.maximum(blocked, self.anticipate * (near if gate is None else near * gate[:pairs]))
+            vt = vt + self._escape_t(vt, jac, rows.n[:pairs], blocked)
             if self.directional:
                 rho, c = self._gains_t(terms, self._gate(rows, vt))
         if self.track:
