@@ -27,7 +27,8 @@ from casf.robots.scene import scene_fields
 # chosen the same way (seeds 200,000+, 24 episodes, successes η = 0 → 0.6; Panda body, UR5e body-avoidable):
 #   Panda barrier: saw 6 → 18, shelf 8 → 9, hammer 23 → 23, pillar 18 → 16;
 #   Panda directional: saw 23 → 23, shelf 12 → 15 (of 32), hammer 24 → 23, pillar 21 → 17;
-#   UR5e barrier: saw 12 → 18, shelf 13 → 22. So on the saw and the shelf, both robots.
+#   UR5e barrier: saw 12 → 18, shelf 13 → 22; directional saw 22 → 23, shelf 24 → 24. So on the saw and the shelf,
+#   both robots; the pillar and hammer tables predate the parameter (the same as η = 0).
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
