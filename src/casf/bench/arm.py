@@ -47,19 +47,23 @@ class ArmEpisodes:
 
 
 def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = 2000,
-                  first_seed: int = FIRST_SEED) -> tuple[list[int], list[list[dict]]]:
-    """The first ``episodes`` seeds from ``first_seed`` whose scenario admits a placement, with their obstacles."""
+                  first_seed: int = FIRST_SEED, progress: bool = False) -> tuple[list[int], list[list[dict]]]:
+    """The first ``episodes`` seeds from ``first_seed`` whose scenario admits a placement, with their obstacles
+    (``progress``: a bar of the placements found, the seeds scanned beside it)."""
     seeds, obstacles, seed = [], [], first_seed
-    while len(seeds) < episodes:
-        if seed - first_seed >= max_seeds:
-            raise ValueError(f"only {len(seeds)} of the {max_seeds} seeds from {first_seed} admit a {scenario!r} placement "
-                             f"for {task!r} on {robot.name}: ask for at most {len(seeds)} episodes")
-        batch = list(range(seed, seed + episodes))
-        for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
-            if placed is not None and len(seeds) < episodes:
-                seeds.append(s)
-                obstacles.append(placed)
-        seed += episodes
+    with tqdm(total=episodes, desc=f"placing {scenario}", disable=not progress, leave=False) as bar:
+        while len(seeds) < episodes:
+            if seed - first_seed >= max_seeds:
+                raise ValueError(f"only {len(seeds)} of the {max_seeds} seeds from {first_seed} admit a {scenario!r} placement "
+                                 f"for {task!r} on {robot.name}: ask for at most {len(seeds)} episodes")
+            batch = list(range(seed, min(seed + episodes, first_seed + max_seeds)))
+            for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
+                if placed is not None and len(seeds) < episodes:
+                    seeds.append(s)
+                    obstacles.append(placed)
+                    bar.update()
+            seed += len(batch)
+            bar.set_postfix(scanned=seed - first_seed)
     return seeds, obstacles
 
 
@@ -154,7 +158,7 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
             log: Callable[[str], None] = print, progress: bool = True, track: float | None = None) -> tuple[list[dict], ArmEpisodes]:
     """The benchmark rows (the unobstructed reference first, then one per method) and every episode;
     ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK)."""
-    seeds, obstacles = episode_seeds(robot, task, scenario, episodes)
+    seeds, obstacles = episode_seeds(robot, task, scenario, episodes, progress=progress)
     avoidable = avoidable_placements(robot, expert_plans(robot, task, seeds)[1], obstacles)
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
