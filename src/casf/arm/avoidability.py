@@ -73,7 +73,7 @@ def hand_path_deviation(robot: Robot, plans: Tensor, centres: Tensor, radii: Ten
             bounds = torch.cat([-RATE * (d - margin), low, -high], 1)
             q = q + _whitened_qp(hessian, linear, rows, bounds)
         deviation = torch.maximum(deviation, (target[:, t] - robot.ee_point(q)).norm(dim=-1))
-        clearance = torch.minimum(clearance, _sphere_rows(robot, q, centres, radii, every=True)[0].amin(-1))
+        clearance = torch.minimum(clearance, _sphere_clearance(robot, robot.body_points(q), centres, radii)[0].amin(-1))
         path.append(q)
     return deviation, clearance, torch.stack(path, 1)
 
@@ -104,17 +104,19 @@ def avoidable_placements(robot: Robot, plans: list[np.ndarray], placements: list
     return verdicts
 
 
-def _sphere_rows(robot: Robot, q: Tensor, centres: Tensor, radii: Tensor, every: bool = False) -> tuple[Tensor, Tensor | None]:
-    """Body-sphere clearances to each episode's sphere: the NEAREST (B, N) and their gradients J_iᵀ n_i (B, N, Q);
-    ``every``: all P clearances (B, P), no gradients."""
-    points, jac = robot.points_and_jacobians(q)  # (B, P, 3), (B, P, 3, Q)
+def _sphere_clearance(robot: Robot, points: Tensor, centres: Tensor, radii: Tensor) -> tuple[Tensor, Tensor]:
+    """Body points (B, P, 3) -> each body sphere's clearance to its episode's sphere (B, P) and the unit normals (B, P, 3)."""
     offset = points - centres[:, None]
     dist = offset.norm(dim=-1)
-    d = dist - radii[:, None] - robot.point_radius.to(q)
-    if every:
-        return d, None
+    return dist - radii[:, None] - robot.point_radius.to(points), offset / dist[..., None]
+
+
+def _sphere_rows(robot: Robot, q: Tensor, centres: Tensor, radii: Tensor) -> tuple[Tensor, Tensor]:
+    """The NEAREST body spheres' clearances (B, N) to each episode's sphere and their gradients J_iᵀ n_i (B, N, Q)."""
+    points, jac = robot.points_and_jacobians(q)  # (B, P, 3), (B, P, 3, Q)
+    d, n = _sphere_clearance(robot, points, centres, radii)
     d_near, idx = torch.topk(d, min(NEAREST, d.shape[1]), dim=-1, largest=False)
-    n = torch.gather(offset / dist[..., None], 1, idx[..., None].expand(-1, -1, 3))
+    n = torch.gather(n, 1, idx[..., None].expand(-1, -1, 3))
     j = torch.gather(jac, 1, idx[..., None, None].expand(-1, -1, 3, robot.dof))
     return d_near, (n[..., None, :] @ j)[..., 0, :]
 

@@ -32,7 +32,7 @@ from casf.robots.body_points import SurfacePoints, sample_surface_points
 from casf.robots.scene import load_obstacles
 
 SCENARIOS = ("free", "ee", "body", "body-avoidable")
-PLACEMENT_KEY = {"free": 0, "ee": 1, "body": 2, "body-avoidable": 2}  # the rng stream: body-avoidable draws body's
+PLACED_AS = {"body-avoidable": "body"}  # a scenario that filters another's placements draws from its rng stream
 SWEEP_LINKS = {"panda": ("link3", "link4", "link5"), "ur5e": ("upper_arm_link", "forearm_link", "wrist_1_link")}
 EE_CLEAR = math.sqrt(math.log(100.0) / 100.0)  # m: w(d) = exp(−κ d²) < 0.01 at the default κ = 100
 START_CLEAR = 0.03  # m between the obstacle and the arm's start
@@ -71,7 +71,7 @@ def place_obstacles(robot: Robot, task: str, scenario: str, seeds: list[int]) ->
     if scenario == "free":
         return [[] for _ in seeds]
     _, plans = expert_plans(robot, task, list(seeds))
-    placed = [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([PLACEMENT_KEY[scenario], seed]))
+    placed = [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([SCENARIOS.index(PLACED_AS.get(scenario, scenario)), seed]))
               for plan, seed in zip(plans, seeds)]
     if scenario != "body-avoidable":
         return placed

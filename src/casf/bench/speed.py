@@ -9,7 +9,6 @@ at least ``min_time`` seconds after a warm-up; the median of the repeats is repo
 from __future__ import annotations
 
 import itertools
-
 import statistics
 import time
 from collections.abc import Callable, Iterable

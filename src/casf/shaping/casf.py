@@ -156,7 +156,7 @@ class CASF(ConstraintHandler):
             check_same_shape(x, v)
         elif self.directional:
             raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
-        rows, _, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
+        rows, _, _, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
         batch = x.shape[:-1]
         return (
             rows.d.T.reshape(*batch, -1),
@@ -283,8 +283,8 @@ class CASF(ConstraintHandler):
         rho, c = self._gains_t(terms, gate)
         return rows, terms, gate, rho, c
 
-    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, RowTerms, Tensor, Tensor]:
-        """Batch last: (rows, their terms, ρ, c) of the metric that shapes vt.
+    def _metric_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, RowTerms, Tensor | None, Tensor, Tensor]:
+        """Batch last: (rows, their terms, v's own approach gate (None unless directional), ρ, c) of the metric that shapes vt.
 
         Directional mode takes two passes: a constraint that v departs from can be approached
         by M⁻¹ v once another constraint has pushed it aside (at the corner of an acute wedge
@@ -296,11 +296,11 @@ class CASF(ConstraintHandler):
         rows, terms, gate, rho, c = self._front(xt, vt)
         if self.directional:
             rho, c = self._gains_t(terms, torch.maximum(gate, self._gate(rows, self._solve(vt, rows.n, rho, c))))
-        return rows, terms, rho, c
+        return rows, terms, gate, rho, c
 
     def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
         """Batch last: ṽ (D, B) and the rows it was shaped by."""
-        rows, _, rho, c = self._metric_t(xt, vt)
+        rows, _, _, rho, c = self._metric_t(xt, vt)
         return self._solve(vt, rows.n, rho, c), rows
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:

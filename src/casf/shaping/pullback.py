@@ -155,7 +155,7 @@ class PullbackCASF(CASF):
 
     def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
         """Batch last: q̇ = M⁻¹ (v + the null-space escape + the hand tracking) (Q, B) and the rows it was shaped by."""
-        rows, terms, rho, c = self._metric_t(xt, vt)
+        rows, terms, gate, rho, c = self._metric_t(xt, vt)
         if not ((self.escape or self.track) and self.num_pair_rows):
             return self._solve(vt, rows.n, rho, c), rows
         _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
@@ -165,7 +165,6 @@ class PullbackCASF(CASF):
             blocked = rho[:pairs]
             if self.anticipate:  # the escape while a link approaches, before the metric brakes it
                 near = terms.influence[:pairs]
-                gate = self._gate(rows, vt)
                 blocked = torch.maximum(blocked, self.anticipate * (near if gate is None else near * gate[:pairs]))
             vt = vt + self._escape_t(vt, jac, rows.n[:pairs], blocked)
             if self.directional:
