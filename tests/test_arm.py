@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from casf.arm.avoidability import TOLERANCE, avoidable_placements, hand_path_deviation
-from casf.arm.demos import PERTURBED_RAMP, PERTURBED_TIME, command_noise, expert_plans, generate_demos, load_demos, save_demos
+from casf.arm.demos import PERTURBED_RAMP, PERTURBED_TIME, command_noise, expert_plans, generate_demos, load_demos, recipe, save_demos
 from casf.arm.policy import REALTIME_STEPS_PER_ACTION, REALTIME_SUBSTEPS, arm_config, load_arm_policy, train_arm
 from casf.arm.scenarios import EE_CLEAR, place_obstacles
 from casf.arm.sim import ArmSim
@@ -50,7 +50,9 @@ def test_the_scripted_expert_succeeds_on_every_task_under_physics(panda, task):
     assert demos.attempts == 2 and len(demos.seeds) == 2  # each kept replay succeeded (run_episode judges)
     for q in demos.targets:
         assert np.isfinite(q).all() and q.shape[1] == 7
-        assert np.abs(np.diff(q, axis=0)).max() < 0.2  # joint targets move smoothly (IK warm-started along the path)
+        # joint targets move smoothly (IK warm-started along the path); the first steps turn the redundant joints
+        # towards the drawn posture (up to a third of its offset per step: 0.26 rad on the shelf's 0.6 rad spread)
+        assert np.abs(np.diff(q, axis=0)).max() < 0.3
 
 
 def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
@@ -74,6 +76,31 @@ def test_perturbed_demonstrations_leave_the_plan_and_are_labelled_with_it(panda,
     assert np.abs(q[1:] - plan[1:len(q)]).max() > 0.03  # ... while the arm was driven off it
     loaded = load_demos(save_demos(demos, tmp_path / "p.safetensors"))
     assert loaded.perturbed == 1 and loaded.seeds == demos.seeds
+
+
+def test_the_posture_spread_moves_the_arm_and_keeps_the_hand_path(panda):
+    seeds = [3, 4, 5, 6]
+    _, homes = expert_plans(panda, "pillar", seeds, posture_noise=0.0)
+    shift = {}
+    for noise in (0.3, 0.6):
+        _, plans = expert_plans(panda, "pillar", seeds, posture_noise=noise)
+        shift[noise] = np.mean([np.abs(p - h).max() for p, h in zip(plans, homes)])
+        for p, h in zip(plans, homes):
+            hand = panda.ee_point(torch.from_numpy(p[1:])) - panda.ee_point(torch.from_numpy(h[1:]))
+            assert hand.norm(dim=-1).max() < 0.01  # the same hand path, to the IK's residual
+    assert 0.05 < shift[0.3] < shift[0.6]
+
+
+def test_the_shelf_recipe_is_the_default_and_is_recorded(panda, tmp_path):
+    demos = generate_demos(panda, "shelf", count=1)
+    assert demos.posture_noise == recipe("panda", "shelf").posture_noise == 0.6
+    assert recipe("panda", "hammer").posture_noise == recipe("ur5e", "shelf").posture_noise == 0.3
+    _, (plan,) = expert_plans(panda, "shelf", demos.seeds, posture_noise=0.6)
+    np.testing.assert_array_equal(demos.targets[0], plan[1:])
+    assert load_demos(save_demos(demos, tmp_path / "s.safetensors")).posture_noise == 0.6
+    assert arm_config(demos).steps == recipe("panda", "shelf").train_steps == 6000
+    assert arm_config(generate_demos(panda, "hammer", count=1)).steps == 3000
+    assert generate_demos(panda, "hammer", count=1, posture_noise=0.6).posture_noise == 0.6
 
 
 def test_command_noise_is_seeded_faded_in_and_of_the_stated_size():
@@ -190,6 +217,7 @@ def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, caps
         (["gen-demos", "--task", "juggle"], "unknown task 'juggle'"),
         (["gen-demos", "--robot", "kuka"], "unknown robot 'kuka'"),
         (["gen-demos", "--task", "hammer", "--perturbed", "-1"], "--perturbed must be >= 0"),
+        (["gen-demos", "--task", "hammer", "--posture-noise", "-1"], "--posture-noise must be >= 0"),
         (["train", "arm", "--robot", "ur5e", "--task", "hammer", "--demos", str(demos), "--out", str(tmp_path / "x")],
          "holds panda/hammer demonstrations"),
         (["bench", "arm", "--robot", "ur5e", "--task", "hammer", "--policy", str(policy)], "policy for robot 'panda'"),

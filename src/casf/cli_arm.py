@@ -33,20 +33,24 @@ def _task(name: str) -> str:
 def cmd_gen_demos(args) -> None:
     from tqdm.auto import tqdm
 
-    from casf.arm.demos import PERTURBED_NOISE, generate_demos, save_demos
+    from casf.arm.demos import PERTURBED_NOISE, generate_demos, recipe, save_demos
 
     robot, task = _robot(args.robot), _task(args.task)
     noise = PERTURBED_NOISE if args.noise is None else args.noise
+    count = recipe(robot.name, task).count if args.count is None else args.count
     if args.perturbed < 0 or not noise > 0.0:
         raise ValueError(f"--perturbed must be >= 0 and --noise > 0, got {args.perturbed} and {noise}")
-    bar = tqdm(total=args.count + args.perturbed, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
+    if args.posture_noise is not None and not args.posture_noise >= 0.0:
+        raise ValueError(f"--posture-noise must be >= 0, got {args.posture_noise}")
+    bar = tqdm(total=count + args.perturbed, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
 
     def progress(kept: int, attempts: int) -> None:
         bar.n = kept
         bar.set_postfix(attempts=attempts)
         bar.refresh()
 
-    demos = generate_demos(robot, task, args.count, seed=args.seed, progress=progress, perturbed=args.perturbed, noise=noise)
+    demos = generate_demos(robot, task, count, seed=args.seed, progress=progress, perturbed=args.perturbed, noise=noise,
+                           posture_noise=args.posture_noise)
     bar.close()
     out = args.out or f"{args.robot}_{task}.safetensors"
     print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations ({demos.perturbed} perturbed) kept of "
@@ -159,7 +163,10 @@ def add_arm_commands(sub, bench, train) -> None:
     """Register gen-demos, train arm, bench arm and run on the main parser's sub-command groups."""
     gen = sub.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
     _robot_and_task(gen)
-    gen.add_argument("--count", type=int, default=50, help="successful demonstrations to keep")
+    gen.add_argument("--count", type=int, help="successful demonstrations to keep (default: the task's recipe, "
+                     "casf.arm.demos.RECIPES: 150 for the Panda shelf, 50 for the others)")
+    gen.add_argument("--posture-noise", type=float, help="std of the expert's null-space posture about home per joint, rad "
+                     "(default: the task's recipe, 0.6 for the Panda shelf, 0.3 for the others)")
     gen.add_argument("--perturbed", type=int, default=0,
                      help="then this many executed with command noise, labelled with the clean plan (DART; default 0)")
     gen.add_argument("--noise", type=float, help="the perturbation's std per joint, rad (default casf.arm.demos.PERTURBED_NOISE)")
@@ -172,7 +179,7 @@ def add_arm_commands(sub, bench, train) -> None:
     _robot_and_task(arm_train)
     arm_train.add_argument("--demos", required=True, help="from `casf gen-demos`")
     arm_train.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
-    arm_train.add_argument("--steps", type=int, help="training steps (default 3,000)")
+    arm_train.add_argument("--steps", type=int, help="training steps (default: the task's recipe, 6,000 for the Panda shelf, 3,000 for the others)")
     arm_train.add_argument("--hidden", type=int)
     arm_train.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
     arm_train.add_argument("--resume", action="store_true")

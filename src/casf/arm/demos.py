@@ -17,6 +17,7 @@ JSON beside them: robot, task, dt, seeds, features, the number of perturbed epis
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +42,38 @@ PERTURBED_RAMP = 5  # control steps over which it fades in (each perturbed episo
 PERTURBED_OFFSET = 5_000  # the perturbed instances' seeds: seed * SEED_STRIDE + PERTURBED_OFFSET + k
 
 
+@dataclass(frozen=True)
+class Recipe:
+    """How a task's demonstrations are made and its policy trained: ``casf gen-demos``' and ``casf train arm``'s defaults.
+
+    count: clean demonstrations kept; posture_noise: the std (rad) of the expert's null-space posture about
+    home, per joint and seed; train_steps: the SFP's training steps (:func:`casf.arm.policy.arm_config`).
+    """
+
+    count: int = 50
+    posture_noise: float = POSTURE_NOISE
+    train_steps: int = 3000
+
+
+# The Panda shelf's body obstacles push its elbow and wrist 0.6–0.9 rad away from the expert's posture (the oracle's
+# avoiding path too), beyond the spread of 50 demonstrations at 0.3 rad: there the policy asked the hand for a tenth
+# of its demonstrated speed and turned the redundant joints back towards the demonstrated posture (cosine 0.8–0.9,
+# seed 200,000), and the episode ran out with the object 17–25 cm above the box while the barrier held the arm clear.
+# Chosen on seeds 200,000+ (Panda shelf, body, 24 episodes; unobstructed / casf-barrier / casf-directional successes;
+# the benchmark's hand tracking and anticipation): 50 demonstrations at 0.3 rad, 3,000 steps 24 / 9 / 13; 50 at 0.6
+# 23 / 10 / 16; 150 at 0.3, 6,000 steps 24 / 15 / 19; 150 at 0.6, 3,000 steps 18 / 8 / 17 (under-trained); 150 at
+# 0.6, 6,000 steps 24 / 20 / 22 (a second training seed 24 / 19 / 17); 100 at 0.9, 3,000 steps 11 / 15 / 15 (too
+# wide to learn); a posture target redrawn once mid-episode (0.3 then 0.6 rad, 50 demonstrations) 17 / 6 / 10.
+# The UR5e shelf (body-avoidable, the same 24-episode protocol) gains nothing from it: 24 / 22 / 24 with the default,
+# 24 / 20 / 23 with 150 at 0.6 rad and 6,000 steps, so it keeps the default.
+RECIPES = {"panda": {"shelf": Recipe(count=150, posture_noise=0.6, train_steps=6000)}}
+
+
+def recipe(robot: str, task: str) -> Recipe:
+    """The :class:`Recipe` of ``robot``'s (a name) ``task`` (the defaults where :data:`RECIPES` has none)."""
+    return RECIPES.get(robot, {}).get(task, Recipe())
+
+
 @dataclass
 class ArmDemos:
     """Demonstrations of one (robot, task): per episode observations (T + 1, Q + F), targets (T, Q), its seed."""
@@ -53,6 +86,7 @@ class ArmDemos:
     seeds: list[int]
     attempts: int
     perturbed: int = 0  # the last ``perturbed`` episodes were executed with command noise (labels: the clean plan)
+    posture_noise: float = POSTURE_NOISE
 
     @property
     def dof(self) -> int:
@@ -69,12 +103,14 @@ def start_configuration(robot: Robot, seed: int) -> np.ndarray:
     return robot.home.numpy() + np.random.default_rng([7, seed]).normal(0.0, START_NOISE, robot.dof)
 
 
-def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT) -> tuple[list, list[np.ndarray]]:
+def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT,
+                 posture_noise: float = POSTURE_NOISE) -> tuple[list, list[np.ndarray]]:
     """Instances and joint-target plans (T_k, Q) by IK from each seed's start, batched over seeds.
 
-    Each seed's expert also draws the posture its redundant joints drift to (POSTURE_NOISE about
-    home): the demonstrations then show the task from a family of arm postures, not one — what
-    a policy needs once a constraint has pushed its elbow aside.
+    Each seed's expert also draws the posture its redundant joints drift to (home + N(0, posture_noise²)
+    per joint): the demonstrations then show the task from a family of arm postures, not one — what
+    a policy needs once a constraint has pushed its elbow aside. The benchmark's obstacles are placed on
+    the plans at the default :data:`POSTURE_NOISE`, whatever the demonstrations were made with.
     """
     origin = task_origin(robot)
     instances = [sample_task(task, origin, s) for s in seeds]
@@ -82,7 +118,7 @@ def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT) -> t
     length = max(len(p) for p in paths)
     padded = np.stack([np.concatenate([p, np.repeat(p[-1:], length - len(p), 0)]) for p in paths])
     starts = torch.from_numpy(np.stack([start_configuration(robot, s) for s in seeds]))
-    postures = torch.from_numpy(np.stack([robot.home.numpy() + np.random.default_rng([11, s]).normal(0.0, POSTURE_NOISE, robot.dof)
+    postures = torch.from_numpy(np.stack([robot.home.numpy() + np.random.default_rng([11, s]).normal(0.0, posture_noise, robot.dof)
                                           for s in seeds]))
     q, _ = ik_track(robot, torch.from_numpy(padded), starts, posture=postures)
     return instances, [np.concatenate([starts[k, None].numpy(), q[k, 1: len(p)].numpy()]) for k, p in enumerate(paths)]
@@ -100,39 +136,46 @@ def command_noise(dof: int, steps: int, seed: int, noise: float = PERTURBED_NOIS
     return np.minimum(1.0, np.arange(steps) / PERTURBED_RAMP)[:, None] * eta
 
 
-def generate_demos(robot: Robot, task: str, count: int = 50, seed: int = 0, dt: float = DT, max_attempts: int | None = None,
-                   progress: Callable[[int, int], None] | None = None, perturbed: int = 0,
-                   noise: float = PERTURBED_NOISE) -> ArmDemos:
+def generate_demos(robot: Robot, task: str, count: int | None = None, seed: int = 0, dt: float = DT,
+                   max_attempts: int | None = None, progress: Callable[[int, int], None] | None = None, perturbed: int = 0,
+                   noise: float = PERTURBED_NOISE, posture_noise: float | None = None) -> ArmDemos:
     """``count`` successful demonstrations of ``task`` (attempts until then, at most ``max_attempts`` = 3 count),
     then ``perturbed`` successful ones executed with :func:`command_noise` of std ``noise`` (at most 8 × perturbed
-    attempts; success is judged on the perturbed execution, the recorded targets are the clean plan)."""
+    attempts; success is judged on the perturbed execution, the recorded targets are the clean plan).
+    ``count`` and ``posture_noise`` (the expert's null-space posture spread, rad) default to the task's :func:`recipe`."""
+    chosen = recipe(robot.name, task)
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r}; choose from {', '.join(TASKS)}")
+    count = chosen.count if count is None else count
+    posture_noise = chosen.posture_noise if posture_noise is None else float(posture_noise)
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
     if perturbed < 0 or not noise > 0.0:
         raise ValueError(f"perturbed must be >= 0 and noise > 0, got {perturbed} and {noise}")
-    observations, targets, seeds, clean = _kept_replays(robot, task, count, seed * SEED_STRIDE, max_attempts or 3 * count, dt,
-                                                        0.0, progress)
+    if not posture_noise >= 0.0:
+        raise ValueError(f"posture_noise must be >= 0, got {posture_noise}")
+    replays = functools.partial(_kept_replays, robot, task, dt=dt, posture_noise=posture_noise)
+    observations, targets, seeds, clean = replays(count, seed * SEED_STRIDE, max_attempts or 3 * count, noise=0.0, progress=progress)
     if len(seeds) < count:
         raise RuntimeError(f"only {len(seeds)} of {clean} expert replays of {task!r} on {robot.name} succeeded (wanted {count})")
     shifted = None if progress is None else (lambda kept, attempts: progress(count + kept, clean + attempts))
-    obs_p, targets_p, seeds_p, noisy = _kept_replays(robot, task, perturbed, seed * SEED_STRIDE + PERTURBED_OFFSET,
-                                                     8 * perturbed, dt, noise, shifted)
+    obs_p, targets_p, seeds_p, noisy = replays(perturbed, seed * SEED_STRIDE + PERTURBED_OFFSET, 8 * perturbed, noise=noise,
+                                               progress=shifted)
     if len(seeds_p) < perturbed:
         raise RuntimeError(f"only {len(seeds_p)} of {noisy} perturbed expert replays of {task!r} on {robot.name} "
                            f"succeeded (wanted {perturbed}; try a smaller noise than {noise} rad)")
-    return ArmDemos(robot.name, task, dt, observations + obs_p, targets + targets_p, seeds + seeds_p, clean + noisy, perturbed)
+    return ArmDemos(robot.name, task, dt, observations + obs_p, targets + targets_p, seeds + seeds_p, clean + noisy, perturbed,
+                    posture_noise)
 
 
-def _kept_replays(robot: Robot, task: str, count: int, first_seed: int, max_attempts: int, dt: float, noise: float,
-                  progress: Callable[[int, int], None] | None) -> tuple[list, list, list, int]:
+def _kept_replays(robot: Robot, task: str, count: int, first_seed: int, max_attempts: int, *, dt: float, noise: float,
+                  posture_noise: float, progress: Callable[[int, int], None] | None) -> tuple[list, list, list, int]:
     """Replay the expert's plans from ``first_seed`` on (commands perturbed where ``noise`` > 0) until ``count``
     succeed or ``max_attempts`` are tried: the kept observations, targets (the clean plans), seeds, and the attempts."""
     observations, targets, seeds, attempt = [], [], [], 0
     while len(seeds) < count and attempt < max_attempts:
         batch = range(attempt, min(attempt + count, max_attempts))
-        instances, plans = expert_plans(robot, task, [first_seed + k for k in batch], dt)
+        instances, plans = expert_plans(robot, task, [first_seed + k for k in batch], dt, posture_noise)
         for instance, plan in zip(instances, plans):
             attempt += 1
             commands = plan[1:] + command_noise(robot.dof, len(plan) - 1, instance.seed, noise, dt) if noise else plan[1:]
@@ -152,7 +195,8 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
     tensors = {"observations": torch.from_numpy(np.concatenate(demos.observations)),
                "targets": torch.from_numpy(np.concatenate(demos.targets)), "episode_ends": torch.from_numpy(ends)}
     meta = {"robot": demos.robot, "task": demos.task, "dt": demos.dt, "seeds": demos.seeds, "attempts": demos.attempts,
-            "features": demos.observations[0].shape[1] - demos.dof, "perturbed": demos.perturbed}
+            "features": demos.observations[0].shape[1] - demos.dof, "perturbed": demos.perturbed,
+            "posture_noise": demos.posture_noise}
     return save_checkpoint(path, tensors, meta, DEMOS_KIND)
 
 
@@ -164,4 +208,4 @@ def load_demos(path: str | Path) -> ArmDemos:
     obs, tgt = tensors["observations"].numpy(), tensors["targets"].numpy()
     return ArmDemos(meta["robot"], meta["task"], float(meta["dt"]), [obs[a:b] for a, b in zip(starts, ends)],
                     [tgt[a:b] for a, b in zip(starts, ends)], list(meta["seeds"]), int(meta["attempts"]),
-                    int(meta.get("perturbed", 0)))
+                    int(meta.get("perturbed", 0)), float(meta.get("posture_noise", POSTURE_NOISE)))

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from casf.arm.demos import ArmDemos
+from casf.arm.demos import ArmDemos, recipe
 from casf.data import make_windows
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
 from casf.policy.io import read_notes
@@ -32,10 +32,11 @@ FEATURE_SPAN = 0.1  # m: the same for the task's positions
 
 
 def arm_config(demos: ArmDemos, **overrides) -> SFPConfig:
-    """The SFP for an arm task (overrides: any :class:`SFPConfig` field)."""
+    """The SFP for an arm task, trained for the task's :func:`casf.arm.demos.recipe` steps (overrides: any
+    :class:`SFPConfig` field)."""
     obs_dim = demos.observations[0].shape[1]
     base = dict(obs_dim=obs_dim, action_dim=demos.dof, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=3,
-                steps=3000, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0,
+                steps=recipe(demos.robot, demos.task).train_steps, batch_size=256, lr=1e-3, warmup_steps=200, sigma0=0.05, gain=2.0,
                 steps_per_action=REALTIME_STEPS_PER_ACTION)
     return SFPConfig(**{**base, **overrides})
 
