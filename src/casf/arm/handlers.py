@@ -7,8 +7,8 @@ from casf.methods import make_handler
 from casf.robots.robot import Robot
 from casf.robots.scene import scene_fields
 
-# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape γ = 6) and, except on the
-# pillar task, brake later than PullbackCASF's default (α0 = 0.01 m instead of 0.05): chosen per task on
+# The barrier variants use the arm's redundancy (PullbackCASF's null-space escape γ = 6) and, on the saw and the
+# hammer, brake later than PullbackCASF's default (α0 = 0.01 m instead of 0.05; the shelf earlier, 0.1, below): chosen per task on
 # seeds 200,000+, never on the benchmark's seeds. Panda, body, covering spheres; successes over 24 episodes
 # (barrier / directional):
 #   γ = 6, α0 = 0.05: pillar 34 / 39 of 48, hammer 5 / 5, saw 4 / 3, shelf 3 / 3
@@ -29,7 +29,11 @@ from casf.robots.scene import scene_fields
 #   Panda directional: saw 23 → 23, shelf 12 → 15 (of 32), hammer 24 → 23, pillar 21 → 17;
 #   UR5e barrier: saw 12 → 18, shelf 13 → 22; directional saw 22 → 23, shelf 24 → 24. So on the saw and the shelf,
 #   both robots; the pillar and hammer tables predate the parameter (the same as η = 0).
-BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.01, "saw": 0.01, "hammer": 0.01}
+# The shelf's α0 again after its policy changed (the recipe of casf.arm.demos: 150 demonstrations at 0.6 rad), seeds
+# 200,000+, barrier / directional: Panda body, 48 episodes, α0 = 0.01 31 / 39, 0.05 34 / 47, 0.1 44 / 48 (24 episodes:
+# 0.02 19 / 23, 0.2 15 / 23, 0.4 14 / 21); UR5e body-avoidable (its policy unchanged), 24 episodes, 0.01 22 / 24,
+# 0.1 24 / 23 (with the Panda's earlier policy 0.01 had been the better: 5 / 7 against 3 / 3 at 0.05, above).
+BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.1, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
 ESCAPE = 6.0
