@@ -33,6 +33,8 @@ from casf.robots.scene import scene_fields
 # 200,000+, barrier / directional: Panda body, 48 episodes, α0 = 0.01 31 / 39, 0.05 34 / 47, 0.1 44 / 48 (24 episodes:
 # 0.02 19 / 23, 0.2 15 / 23, 0.4 14 / 21); UR5e body-avoidable (its policy unchanged), 24 episodes, 0.01 22 / 24,
 # 0.1 24 / 23 (with the Panda's earlier policy 0.01 had been the better: 5 / 7 against 3 / 3 at 0.05, above).
+# Not for the saw and the hammer (their policies unchanged; Panda body, 24 episodes, α0 = 0.01 → 0.1): saw 18 / 23 →
+# 21 / 20, hammer 23 / 24 → 11 / 22.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.1, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
