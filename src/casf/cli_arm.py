@@ -54,7 +54,7 @@ def cmd_gen_demos(args) -> None:
     bar.close()
     out = args.out or f"{args.robot}_{task}.safetensors"
     print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations ({demos.perturbed} perturbed) kept of "
-          f"{demos.attempts} expert replays")
+          f"{demos.attempts} expert replays (posture spread {demos.posture_noise:g} rad)")
 
 
 def cmd_train_arm(args) -> None:
