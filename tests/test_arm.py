@@ -50,9 +50,10 @@ def test_the_scripted_expert_succeeds_on_every_task_under_physics(panda, task):
     assert demos.attempts == 2 and len(demos.seeds) == 2  # each kept replay succeeded (run_episode judges)
     for q in demos.targets:
         assert np.isfinite(q).all() and q.shape[1] == 7
-        # joint targets move smoothly (IK warm-started along the path); the first steps turn the redundant joints
-        # towards the drawn posture (up to a third of its offset per step: 0.26 rad on the shelf's 0.6 rad spread)
-        assert np.abs(np.diff(q, axis=0)).max() < 0.3
+        # joint targets move smoothly (IK warm-started along the path), after the first steps, which turn the redundant
+        # joints towards the drawn posture (up to a third of its offset per step: 0.26 rad on the shelf's 0.6 rad spread)
+        steps = np.abs(np.diff(q, axis=0))
+        assert steps[5:].max() < 0.15 and steps.max() < 0.3
 
 
 def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
