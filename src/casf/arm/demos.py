@@ -66,6 +66,8 @@ class Recipe:
 # wide to learn); a posture target redrawn once mid-episode (0.3 then 0.6 rad, 50 demonstrations) 17 / 6 / 10.
 # The UR5e shelf (body-avoidable, the same 24-episode protocol) gains nothing from it: 24 / 22 / 24 with the default,
 # 24 / 20 / 23 with 150 at 0.6 rad and 6,000 steps, so it keeps the default.
+# Nor do the Panda's saw and hammer (the shelf's recipe, α0 0.01): saw 6 / 6 / 7 (the unobstructed policy breaks down),
+# hammer 24 / 21 / 24 against 24 / 23 / 24 with the default.
 RECIPES = {"panda": {"shelf": Recipe(count=150, posture_noise=0.6, train_steps=6000)}}
 
 
