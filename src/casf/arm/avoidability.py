@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from casf.arm.demos import stack_padded
 from casf.baselines.halfspace_qp import solve_halfspace_qp
 from casf.robots import Robot
 
@@ -94,9 +95,7 @@ def avoidable_placements(robot: Robot, plans: list[np.ndarray], placements: list
     verdicts: list[bool | None] = [None] * len(placements)
     if not spheres:
         return verdicts
-    length = max(len(plans[k]) for k in spheres)
-    padded = torch.from_numpy(np.stack([np.concatenate([plans[k], np.repeat(plans[k][-1:], length - len(plans[k]), 0)])
-                                        for k in spheres]))
+    padded = torch.from_numpy(stack_padded([plans[k] for k in spheres]))
     centres = torch.tensor([placements[k][0]["center"] for k in spheres], dtype=torch.float64)
     radii = torch.tensor([placements[k][0]["radius"] for k in spheres], dtype=torch.float64)
     for k, ok in zip(spheres, avoidable(robot, padded, centres, radii, tolerance).tolist()):

@@ -105,6 +105,12 @@ def start_configuration(robot: Robot, seed: int) -> np.ndarray:
     return robot.home.numpy() + np.random.default_rng([7, seed]).normal(0.0, START_NOISE, robot.dof)
 
 
+def stack_padded(arrays: list[np.ndarray]) -> np.ndarray:
+    """Arrays (T_k, ...) stacked to (K, max T_k, ...), each shorter one padded with its last row (a plan that holds its end)."""
+    length = max(len(a) for a in arrays)
+    return np.stack([np.concatenate([a, np.repeat(a[-1:], length - len(a), 0)]) for a in arrays])
+
+
 def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT,
                  posture_noise: float = POSTURE_NOISE) -> tuple[list, list[np.ndarray]]:
     """Instances and joint-target plans (T_k, Q) by IK from each seed's start, batched over seeds.
@@ -117,8 +123,7 @@ def expert_plans(robot: Robot, task: str, seeds: list[int], dt: float = DT,
     origin = task_origin(robot)
     instances = [sample_task(task, origin, s) for s in seeds]
     paths = [expert_path(inst, dt) for inst in instances]
-    length = max(len(p) for p in paths)
-    padded = np.stack([np.concatenate([p, np.repeat(p[-1:], length - len(p), 0)]) for p in paths])
+    padded = stack_padded(paths)
     starts = torch.from_numpy(np.stack([start_configuration(robot, s) for s in seeds]))
     postures = torch.from_numpy(np.stack([robot.home.numpy() + np.random.default_rng([11, s]).normal(0.0, posture_noise, robot.dof)
                                           for s in seeds]))

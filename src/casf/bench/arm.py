@@ -159,7 +159,9 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     """The benchmark rows (the unobstructed reference first, then one per method) and every episode;
     ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK)."""
     seeds, obstacles = episode_seeds(robot, task, scenario, episodes, progress=progress)
-    avoidable = avoidable_placements(robot, expert_plans(robot, task, seeds)[1], obstacles)
+    # the oracle's verdict per episode; body-avoidable kept only the seeds it avoids (no second run of the oracle)
+    avoidable = ([True] * len(seeds) if scenario == "body-avoidable"
+                 else avoidable_placements(robot, expert_plans(robot, task, seeds)[1], obstacles))
     steps = [episode_steps(robot, task, s) for s in seeds]
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
