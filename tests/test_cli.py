@@ -11,6 +11,7 @@ from casf.cli import main
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
+    (["bench", "arm", "--policy", "p", "--episodes", "60", "--max-seeds", "50"], "need 1 <= --episodes <= --max-seeds"),
 ])
 def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -83,6 +83,8 @@ def cmd_bench_arm(args) -> None:
     robot, task = _robot(args.robot), _task(args.task)
     if args.scenario not in SCENARIOS and not Path(args.scenario).is_file():
         raise ValueError(f"unknown scenario {args.scenario!r}: {', '.join(SCENARIOS)}, or a scene JSON file")
+    if args.episodes < 1 or args.max_seeds < args.episodes:
+        raise ValueError(f"need 1 <= --episodes <= --max-seeds, got {args.episodes} and {args.max_seeds}")
     methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
     unknown = [m for m in methods if m not in ROBOT_METHODS]
     if unknown:
@@ -90,7 +92,7 @@ def cmd_bench_arm(args) -> None:
     policy = load_arm_policy(args.policy, args.robot, task)
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
                          log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress,
-                         track=_track(args.track))
+                         track=_track(args.track), max_seeds=args.max_seeds)
     print(format_table(rows))
     paired = paired_comparisons(rows)
     if paired:
@@ -195,6 +197,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.add_argument("--episodes", type=int, default=50)
     arm.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
     arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")
+    arm.add_argument("--max-seeds", type=int, default=2000, help="seeds from 100,000 scanned for placements (default 2000)")
     arm.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's, casf.arm.handlers.TRACK)")
     arm.add_argument("--json")
     arm.add_argument("--plots", help="folder for the end-effector paths, the swept-robot overlays (and GIFs with --video)")

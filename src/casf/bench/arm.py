@@ -36,6 +36,7 @@ from casf.robots.scene import scene_fields
 FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
+MAX_SEEDS = 2000  # seeds scanned for placements by default (the UR5e hammer's body-avoidable admits ~1 in 80)
 @dataclass
 class ArmEpisodes:
     """Per method the episodes' results; the seeds, obstacles and the unobstructed reference rollouts."""
@@ -46,7 +47,7 @@ class ArmEpisodes:
     reference: list[EpisodeResult]
 
 
-def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = 2000,
+def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_seeds: int = MAX_SEEDS,
                   first_seed: int = FIRST_SEED, progress: bool = False) -> tuple[list[int], list[list[dict]]]:
     """The first ``episodes`` seeds from ``first_seed`` whose scenario admits a placement, with their obstacles
     (``progress``: a bar of the placements found, the seeds scanned beside it)."""
@@ -55,7 +56,7 @@ def episode_seeds(robot: Robot, task: str, scenario: str, episodes: int, max_see
         while len(seeds) < episodes:
             if seed - first_seed >= max_seeds:
                 raise ValueError(f"only {len(seeds)} of the {max_seeds} seeds from {first_seed} admit a {scenario!r} placement "
-                                 f"for {task!r} on {robot.name}: ask for at most {len(seeds)} episodes")
+                                 f"for {task!r} on {robot.name}: ask for at most {len(seeds)} episodes, or scan more seeds (--max-seeds)")
             batch = list(range(seed, min(seed + episodes, first_seed + max_seeds)))
             for s, placed in zip(batch, place_obstacles(robot, task, scenario, batch)):
                 if placed is not None and len(seeds) < episodes:
@@ -155,10 +156,12 @@ def summarise(rows: list[dict], seeds: Sequence[int], avoidable: Sequence[bool |
 
 def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy, episodes: int = 50,
             methods: Sequence[str] = ROBOT_METHODS, margin: float = MARGIN, dt: float = 0.05,
-            log: Callable[[str], None] = print, progress: bool = True, track: float | None = None) -> tuple[list[dict], ArmEpisodes]:
+            log: Callable[[str], None] = print, progress: bool = True, track: float | None = None,
+            max_seeds: int = MAX_SEEDS) -> tuple[list[dict], ArmEpisodes]:
     """The benchmark rows (the unobstructed reference first, then one per method) and every episode;
-    ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK)."""
-    seeds, obstacles = episode_seeds(robot, task, scenario, episodes, progress=progress)
+    ``track`` overrides the barrier variants' hand tracking τ (None: the task's choice, casf.arm.handlers.TRACK);
+    ``max_seeds``: how many seeds from FIRST_SEED may be scanned for placements."""
+    seeds, obstacles = episode_seeds(robot, task, scenario, episodes, max_seeds, progress=progress)
     # the oracle's verdict per episode; body-avoidable kept only the seeds it avoids (no second run of the oracle)
     avoidable = ([True] * len(seeds) if scenario == "body-avoidable"
                  else avoidable_placements(robot, expert_plans(robot, task, seeds)[1], obstacles))
