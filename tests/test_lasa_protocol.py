@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts
-from casf.data.lasa import load_lasa
+from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
+from casf.data.lasa import load_lasa, start_offset_copies
 
 
 @pytest.mark.parametrize("shape, fractions", [("Khamesh", (0.6, 0.5)), ("NShape", (0.25, 0.2)), ("Sshape", (0.35, 0.5)),
@@ -25,6 +25,30 @@ def test_perturbed_starts_are_seeded_and_reproducible():
     assert torch.equal(a[0], shape.demos[6][0].float())  # the test demonstration's own start comes first
     spread = (a[1:] - a[0]).std()
     assert 0.02 < spread < 0.1
+
+
+def test_start_offset_copies_move_the_start_and_keep_the_goal():
+    paths = load_lasa("Sshape").demos[:2]
+    copies = start_offset_copies(paths, 3, 0.2, torch.Generator().manual_seed(0))
+    again = start_offset_copies(paths, 3, 0.2, torch.Generator().manual_seed(0))
+    assert len(copies) == 6 and all(torch.equal(a, b) for a, b in zip(copies, again))
+    offsets = torch.stack([c - paths[i // 3] for i, c in enumerate(copies)])  # (6, T, 2)
+    assert offsets[:, 0].norm(dim=-1).min() > 1e-3 and offsets[:, -1].abs().max() == 0  # displaced start, the same goal
+    halfway = offsets.shape[1] // 2
+    torch.testing.assert_close(offsets[:, halfway], offsets[:, 0] * (1 - halfway / (offsets.shape[1] - 1)))  # linear fade
+    with pytest.raises(ValueError, match="sigma > 0"):
+        start_offset_copies(paths, 1, 0.0, torch.Generator())
+
+
+def test_start_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
+    from casf.bench.lasa import lasa_config
+
+    shape, config = load_lasa("Line"), lasa_config()
+    plain = policy_cache_path(shape, LasaProtocol(), config, tmp_path)
+    assert plain == policy_cache_path(shape, LasaProtocol(start_sigma=0.5), config, tmp_path)  # unused σ: the same policy
+    assert plain != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
+    assert policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path) != policy_cache_path(
+        shape, LasaProtocol(start_copies=8, start_sigma=0.3), config, tmp_path)
 
 
 def test_per_shape_tuning_never_picks_a_violating_setting():

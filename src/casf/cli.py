@@ -171,7 +171,8 @@ def _lasa_setup(args):
         overrides["gain"] = args.gain
     if args.sigma0 is not None:
         overrides["sigma0"] = args.sigma0
-    protocol = LasaProtocol(**{k: getattr(args, k) for k in ("observation", "placement", "tuning", "starts") if hasattr(args, k)})
+    chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma")
+    protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
     return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
 
@@ -308,6 +309,10 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--observation", choices=("position-velocity", "position"), default="position-velocity",
                         help="what the policy observes per step")
+    parser.add_argument("--start-copies", type=int, default=0,
+                        help="train also on N copies of each demonstration whose start is displaced by N(0, σ²), the "
+                             "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")
+    parser.add_argument("--start-sigma", type=float, default=0.1, help="σ of --start-copies (normalised units)")
     parser.add_argument("--displaced", action="store_true",
                         help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
     parser.add_argument("--seed", type=int, default=0)

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from casf.data import make_windows
-from casf.data.lasa import LasaShape, load_lasa, position_velocity
+from casf.data.lasa import LasaShape, load_lasa, position_velocity, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -78,6 +78,8 @@ class LasaProtocol:
     start_noise: float = 0.05
     early_fraction: float = 0.9  # the prototype rejects rollouts at the goal before this fraction of the GT length
     tuning: str = "train"  # "train": METHOD_PARAMS; "per-shape": the best zero-violation setting on the test rollouts
+    start_copies: int = 0  # per training demonstration, copies with a start offset N(0, start_sigma²) fading to 0 at the goal
+    start_sigma: float = 0.1
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
@@ -86,6 +88,8 @@ class LasaProtocol:
                 raise ValueError(f"LASA {name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.starts < 1:
             raise ValueError(f"starts must be >= 1, got {self.starts}")
+        if self.start_copies < 0 or not self.start_sigma > 0.0:
+            raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
 
 
 # One rule for all shapes, chosen by `casf bench lasa-sweep` on the training demonstrations (0–5) of the
@@ -128,16 +132,21 @@ def episodes(shape: LasaShape, demos: Sequence[int], observation: str = "positio
     """Observations ([x, ẋ] (T, 4) or x (T, 2)) and actions = positions (T, 2), float32, for the given demonstrations."""
     if observation not in OBSERVATIONS:
         raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    actions = [shape.demos[i].float() for i in demos]
-    if observation == "position":
-        return [a.clone() for a in actions], actions
-    return [position_velocity(shape.demos[i], shape.dt).float() for i in demos], actions
+    paths = [shape.demos[i] for i in demos]
+    return [observe_path(p, shape.dt, observation) for p in paths], [p.float() for p in paths]
+
+
+def observe_path(positions: Tensor, dt: float, observation: str) -> Tensor:
+    """The observations (T, 4) or (T, 2), float32, along a path of positions (T, 2), as :func:`episodes` makes them."""
+    return positions.float() if observation == "position" else position_velocity(positions, dt).float()
 
 
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
     """Where the policy for (shape, data protocol, config) is cached: a hash of everything that defines it."""
-    key = json.dumps({"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos,
-                      "observation": protocol.observation, "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
+    data = {"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos, "observation": protocol.observation}
+    if protocol.start_copies:  # (keys without it are the policies cached before it existed)
+        data.update(start_copies=protocol.start_copies, start_sigma=protocol.start_sigma)
+    key = json.dumps({**data, "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
 
@@ -149,6 +158,11 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
         return load_policy(path)
     torch.manual_seed(config.seed)
     obs, actions = episodes(shape, protocol.train_demos, protocol.observation)
+    if protocol.start_copies:
+        copies = start_offset_copies([shape.demos[i] for i in protocol.train_demos], protocol.start_copies,
+                                     protocol.start_sigma, torch.Generator().manual_seed(config.seed))
+        obs += [observe_path(p, shape.dt, protocol.observation) for p in copies]
+        actions += [p.float() for p in copies]
     policy = StreamingFlowPolicy(config)
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
     data = make_windows(obs, actions, config.obs_horizon, config.pred_horizon)

@@ -60,3 +60,21 @@ def position_velocity(positions: Tensor, dt: float) -> Tensor:
     velocity = torch.zeros_like(positions)
     velocity[1:] = (positions[1:] - positions[:-1]) / dt
     return torch.cat([positions, velocity], dim=-1)
+
+
+def start_offset_copies(paths: list[Tensor], copies: int, sigma: float, generator: torch.Generator) -> list[Tensor]:
+    """``copies`` variants of every path (T, 2) whose start is displaced and whose end is not:
+
+        p′(t_i) = p(t_i) + (1 − i/(T − 1)) δ,    δ ~ N(0, σ² I) per copy,
+
+    an offset that fades linearly to zero at the goal: demonstrations of how a start off the
+    demonstrated ones goes on (the held-out LASA demonstration starts 0.07–0.35 from every other).
+    Returned in order, path by path; ``generator`` makes them reproducible.
+    """
+    if copies < 0 or not sigma > 0.0:
+        raise ValueError(f"need copies >= 0 and sigma > 0, got {copies} and {sigma}")
+    out = []
+    for p in paths:
+        fade = 1.0 - torch.linspace(0.0, 1.0, len(p), dtype=p.dtype)[:, None]  # (T, 1)
+        out += [p + fade * sigma * torch.randn(1, 2, generator=generator, dtype=p.dtype) for _ in range(copies)]
+    return out
