@@ -36,7 +36,9 @@ from casf.robots.scene import scene_fields
 FIRST_SEED = 100_000
 BUDGET = 1.3  # episode length / the expert's plan length
 MARGIN = 0.01  # m kept by the shaped commands (the arm trails them under physics)
-MAX_SEEDS = 2000  # seeds scanned for placements by default (the UR5e hammer's body-avoidable admits ~1 in 80)
+MAX_SEEDS = 2000  # seeds scanned for placements by default (the UR5e hammer's body-avoidable admits ~1 in 60)
+
+
 @dataclass
 class ArmEpisodes:
     """Per method the episodes' results; the seeds, obstacles and the unobstructed reference rollouts."""
