@@ -128,16 +128,8 @@ def observe(positions: Tensor, previous: Tensor, dt: float, observation: str) ->
     return torch.cat([positions, (positions - previous) / dt], dim=-1)
 
 
-def episodes(shape: LasaShape, demos: Sequence[int], observation: str = "position-velocity") -> tuple[list[Tensor], list[Tensor]]:
-    """Observations ([x, ẋ] (T, 4) or x (T, 2)) and actions = positions (T, 2), float32, for the given demonstrations."""
-    if observation not in OBSERVATIONS:
-        raise ValueError(f"observation must be one of {OBSERVATIONS}, got {observation!r}")
-    paths = [shape.demos[i] for i in demos]
-    return [observe_path(p, shape.dt, observation) for p in paths], [p.float() for p in paths]
-
-
 def observe_path(positions: Tensor, dt: float, observation: str) -> Tensor:
-    """The observations (T, 4) or (T, 2), float32, along a path of positions (T, 2), as :func:`episodes` makes them."""
+    """The observations ([x, ẋ] (T, 4) or x (T, 2)), float32, along a path of positions (T, 2)."""
     return positions.float() if observation == "position" else position_velocity(positions, dt).float()
 
 
@@ -157,12 +149,10 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
     if path.is_file():
         return load_policy(path)
     torch.manual_seed(config.seed)
-    obs, actions = episodes(shape, protocol.train_demos, protocol.observation)
+    paths = [shape.demos[i] for i in protocol.train_demos]
     if protocol.start_copies:
-        copies = start_offset_copies([shape.demos[i] for i in protocol.train_demos], protocol.start_copies,
-                                     protocol.start_sigma, torch.Generator().manual_seed(config.seed))
-        obs += [observe_path(p, shape.dt, protocol.observation) for p in copies]
-        actions += [p.float() for p in copies]
+        paths += start_offset_copies(paths, protocol.start_copies, protocol.start_sigma, torch.Generator().manual_seed(config.seed))
+    obs, actions = [observe_path(p, shape.dt, protocol.observation) for p in paths], [p.float() for p in paths]
     policy = StreamingFlowPolicy(config)
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
     data = make_windows(obs, actions, config.obs_horizon, config.pred_horizon)
