@@ -185,7 +185,8 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert len(q) > 100 and ee_clearance.min() > 0.25  # the end-effector never comes near: only the body sees it
     results = {}
     variants = {"escape": {"escape": 6.0}, "tracking": {"escape": 6.0, "track": 1.0},
-                "anticipation": {"escape": 6.0, "anticipate": 0.6, "track": 1.0}}
+                "anticipation": {"escape": 6.0, "anticipate": 0.6, "track": 1.0},
+                "slide": {"escape": 6.0, "anticipate": 0.6, "track": 1.0, "slide": True}}
     for name, params in (("none", {}), ("ee-casf", {}), ("casf-barrier", {}), *variants.items()):
         shaper = make_handler("casf-barrier" if name in variants else name, scene_fields(specs), robot=panda, **params)
         lowest = np.full(len(q), np.inf)
@@ -198,6 +199,7 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["escape"] > 0).all(), results["escape"].min()  # the null-space escape keeps the guarantee
     assert (results["tracking"] > 0).all(), results["tracking"].min()  # and so does the hand tracking
     assert (results["anticipation"] > 0).all(), results["anticipation"].min()  # and the anticipated escape
+    assert (results["slide"] > 0).all(), results["slide"].min()  # and the slide along the blocked link's constraint
 
 
 def stalled_elbow(panda):
@@ -305,8 +307,9 @@ def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_argumen
         PullbackCASF(robot, far, points="ee", track=1.0)
 
 
-def test_joint_limits_are_never_crossed(panda):
-    shaper = PullbackCASF(panda, [], schedule="barrier")
+@pytest.mark.parametrize("slide", [False, True])
+def test_joint_limits_are_never_crossed(panda, slide):
+    shaper = PullbackCASF(panda, [], schedule="barrier", slide=slide)
     q = random_q(panda, 100, 3)
     push = torch.sign(torch.randn(100, panda.dof, generator=torch.Generator().manual_seed(4), dtype=F64)) * 2.0
     lower, upper = panda.joint_limits.lower, panda.joint_limits.upper

@@ -379,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     arm_barrier = bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
     arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
-    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape and casf-directional+escape+track)")
+    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape, casf-directional+escape+track and the same +slide)")
     arm_barrier.add_argument("--rollouts", type=int, default=1000, help="random starts (those in contact are dropped)")
     arm_barrier.add_argument("--steps", type=int, default=80)
     arm_barrier.add_argument("--dt", type=float, default=0.02)

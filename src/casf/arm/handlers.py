@@ -35,6 +35,12 @@ from casf.robots.scene import scene_fields
 # 0.1 24 / 23 (with the Panda's earlier policy 0.01 had been the better: 5 / 7 against 3 / 3 at 0.05, above).
 # Not for the saw and the hammer (their policies unchanged; Panda body, 24 episodes, α0 = 0.01 → 0.1): saw 18 / 23 →
 # 21 / 20, hammer 23 / 24 → 11 / 22.
+# The slide (CASF's ``slide``: a cut Euler step spends its remaining time along the constraint that cut it) on every
+# task: seeds 200,000+, body, 8 episodes per (robot, task), barrier / directional, one process alternating per episode,
+# Euler passes per control step without → with it: Panda pillar 1.06 / 1.07 → 1.05 / 1.06, hammer 1.27 / 1.23 → 1.07 /
+# 1.07, saw 1.20 / 1.13 → 1.05 / 1.05, shelf 1.14 / 1.04 → 1.02 / 1.02; UR5e pillar 1.40 / 1.52 → 1.09 / 1.09, hammer
+# 2.35 / 2.34 → 1.16 / 1.15, saw 2.13 / 2.14 → 1.23 / 1.50, shelf 1.02 / 1.11 → 1.01 / 1.02; successes the same in 14 of
+# the 16 pairs (Panda hammer directional 8 → 7 of 8, Panda shelf barrier 6 → 8), no collisions.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.1, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}
@@ -47,7 +53,7 @@ def method_params(robot: str, task: str, method: str, track: float | None = None
     if method not in ("casf-barrier", "casf-directional"):
         return {}
     chosen = TRACK.get(robot, {}).get(task, 0.0) if track is None else float(track)
-    return {"escape": ESCAPE, "anticipate": ANTICIPATE[task], "alpha": BARRIER_ALPHA[task], "track": chosen}
+    return {"escape": ESCAPE, "anticipate": ANTICIPATE[task], "alpha": BARRIER_ALPHA[task], "track": chosen, "slide": True}
 
 
 def arm_handler(method: str, obstacles: list[dict], robot: Robot, task: str, margin: float,

@@ -23,9 +23,10 @@ from casf.robots.scene import MujocoScene, scene_fields
 F64 = torch.float64
 ELBOW = {"panda": "link4", "ur5e": "forearm_link"}
 # The barrier variants with the arm's redundancy terms as `casf bench arm` uses them (the escape γ, hand tracking
-# τ = 1), at PullbackCASF's default α0 (that benchmark also sets α0 per task): name -> (method, parameters).
+# τ = 1, the slide), at PullbackCASF's default α0 (that benchmark also sets α0 per task): name -> (method, parameters).
 VARIANTS = {"casf-barrier+escape": ("casf-barrier", {"escape": ESCAPE}),
-            "casf-directional+escape+track": ("casf-directional", {"escape": ESCAPE, "track": 1.0})}
+            "casf-directional+escape+track": ("casf-directional", {"escape": ESCAPE, "track": 1.0}),
+            "casf-directional+escape+track+slide": ("casf-directional", {"escape": ESCAPE, "track": 1.0, "slide": True})}
 BARRIER_METHODS = (*ROBOT_METHODS, *VARIANTS)
 
 

@@ -13,7 +13,7 @@ from casf.fields import ConstraintRows, DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
-from casf.shaping.steps import approach_rounding, step_bound
+from casf.shaping.steps import approach_rounding, slide, step_bound
 
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
@@ -64,6 +64,11 @@ class CASF(ConstraintHandler):
     c = 1 + Σ_k w_k β_k is floored at ``tangent_floor``. The normal stiffness
     is max(α, β) (the normal direction is never softer than the tangent ones).
 
+    ``slide=True`` (beyond the paper; barrier schedule): an Euler step that the bound cuts short
+    spends the rest of its time along the tangent plane of the constraint that cut it
+    (:func:`casf.shaping.steps.slide`), with the same guarantee. Without it the rest of the
+    step is left to further sub-steps, each as short when the state presses on a constraint.
+
     ``directional=True`` (beyond the paper): each constraint's term is gated
     by g(s_k), s_k = −(n_k·v)/‖v‖ the cosine of the approach angle
     (:func:`approach_gate`): velocities moving away from or along a constraint
@@ -87,6 +92,7 @@ class CASF(ConstraintHandler):
             in float64 after long pushes); a margin of 1e-9 makes d > 0 strict.
         gate_width: the approach cosine at which the gate is fully open.
         tangent_floor: lower bound of c = 1 + Σ w β.
+        slide: spend a short Euler step's remaining time along the binding constraint (barrier schedule).
         compile: run the two stages (fields and gains; the solve) through ``torch.compile``
             with dynamic batch size. Compiled separately on purpose: fused into one graph,
             inductor recomputes the normals inside every entry of the D×D system (6× slower).
@@ -109,6 +115,7 @@ class CASF(ConstraintHandler):
         margin: float = 0.0,
         gate_width: float = 0.1,
         tangent_floor: float = 0.25,
+        slide: bool = False,
         compile: bool = False,
     ):
         if schedule not in SCHEDULES:
@@ -125,6 +132,9 @@ class CASF(ConstraintHandler):
         self.margin = float(margin)
         self.gate_width = float(gate_width)
         self.tangent_floor = float(tangent_floor)
+        if slide and schedule != "barrier":
+            raise ValueError("slide spends the time the barrier's step bound leaves: it needs schedule='barrier'")
+        self.slide = bool(slide)
         defaults = DEFAULTS[schedule]
         k = self.constraints.num_components
         self._front = torch.compile(self._front_t, dynamic=True) if compile else self._front_t
@@ -202,17 +212,44 @@ class CASF(ConstraintHandler):
         inside: deeper), h is cut (see :meth:`_check_step_t`) — never below the
         proven curvature bound where the rows have one (a step at that bound is kept unchecked) —
         at most ``MAX_SHRINKS`` times, then 0 (the sample holds its state, which is safe). Each
-        check costs one evaluation of the checked distances. Paper schedule: the plain step h = dt.
+        check costs one evaluation of the checked distances. With ``slide``, a step cut short goes on
+        along the binding constraint for s more (h reported as h + s; checked rows checked again at
+        the end, s = 0 where they fail). Paper schedule: the plain step h = dt.
         """
         dt = self._step_lengths(x, v, dt).reshape(-1)
         xt, vt = _batch_last(x), _batch_last(v)
         ut, rows = self._shaped_t(xt, vt)
         h = dt
+        x_next = None
         if self.schedule == "barrier":
             h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
             if rows.checked is not None:
                 h = self._check_step_t(xt, ut, vt, rows, h)
-        return (xt + h * ut).T.reshape(x.shape), h.reshape(x.shape[:-1])
+            if self.slide and bool((h < dt).any()):
+                x_next, h = self._slide_t(xt, ut, vt, rows, h, dt)
+        if x_next is None:
+            x_next = xt + h * ut
+        return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
+
+    def _slide_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
+        """Batch last: (x + h u + s u′ (D, B), h + s (B)) with the slide of :func:`casf.shaping.steps.slide`; checked
+        rows are evaluated at the end and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
+        s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION)
+        x_next = xt + h * ut + s * along
+        if rows.checked is not None and bool((s > 0).any()):
+            failed = self._check_end_t(x_next, rows, h + s, approach_rounding(vt))[1]
+            s = torch.where(failed, torch.zeros_like(s), s)
+            x_next = xt + h * ut + s * along
+        return x_next, h + s
+
+    def _check_end_t(self, x_next: Tensor, rows: ConstraintRows, h: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+        """The checked distances' losses (C, B) over a step of length h (B) that ends at x_next (D, B), and per sample (B)
+        whether one ends below d − θ d⁺: lost more than the fraction θ of its clearance, or (inside, below
+        −``CHECK_DEPTH``) gone deeper than the rounding of the check and of the approach speeds (τ (B)) allow."""
+        loss = rows.checked - (self.constraints.checked_t(x_next) - self.margin)  # (C, B)
+        allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)
+        deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
+        return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
 
     def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor) -> Tensor:
         """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
@@ -225,14 +262,11 @@ class CASF(ConstraintHandler):
         ``MAX_SHRINKS`` failures the sample gets h = 0.
         """
         allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
-        distance_rounding = CHECK_ROUNDING * torch.finfo(h.dtype).eps
         tau = approach_rounding(vt)  # (B,): as in the tangent bound, a step may sink by h τ
-        deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         proven = None  # computed at the first failed check (most steps pass at once)
         last = None  # the previous failed (h, losses)
         for _ in range(MAX_SHRINKS + 1):
-            loss = rows.checked - (self.constraints.checked_t(xt + h * ut) - self.margin)  # (C, B)
-            failed = (loss > allowance + deep * (distance_rounding + h * tau)).any(0)  # (B,)
+            loss, failed = self._check_end_t(xt + h * ut, rows, h, tau)
             if proven is None and bool(failed.any()):
                 proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
             bad = failed if proven is None else failed & (h > proven)

@@ -84,7 +84,7 @@ class PullbackCASF(CASF):
     Args:
         robot: a :class:`casf.Robot`.
         fields: workspace obstacles (3-D fields, world metres).
-        schedule, directional, margin, gate_width, tangent_floor, compile: as :class:`casf.CASF`.
+        schedule, directional, margin, gate_width, tangent_floor, slide, compile: as :class:`casf.CASF`.
         kappa, alpha, beta: the workspace rows' influence (1/m²), stiffness (α, or α0 in metres
             for the barrier) and tangent stiffness; None takes the defaults (κ = 100: w = 1/2
             at 8 cm; barrier α0 = 0.05, paper α = 20; β = 0).
@@ -107,7 +107,7 @@ class PullbackCASF(CASF):
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
                  pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
-                 tangent_floor: float = 0.25, compile: bool = False):
+                 tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
         if pullback not in PULLBACKS:
@@ -133,7 +133,7 @@ class PullbackCASF(CASF):
             alpha=per_row(ws_alpha, 0.0, defaults["alpha"] if limit_alpha is None else limit_alpha),
             beta=per_row(0.0 if full else beta_ws, 0.0, defaults["beta"] if limit_beta is None else limit_beta),
             schedule=schedule, directional=directional, margin=margin, gate_width=gate_width,
-            tangent_floor=tangent_floor, compile=compile,
+            tangent_floor=tangent_floor, slide=slide, compile=compile,
         )
         self.robot = robot
         if not escape >= 0.0:

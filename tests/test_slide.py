@@ -1,0 +1,97 @@
+"""The barrier's slide: a step cut short goes on along the constraint that cut it, with the plain step's guarantee."""
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from casf import CASF, Box, HalfSpace, Sphere
+from casf.integrators import handler_euler
+from casf.shaping.casf import STEP_FRACTION
+
+F64 = torch.float64
+
+
+def test_a_point_pressed_on_a_wall_slides_along_it_for_the_whole_step():
+    """Pushed into the wall y >= 0 at 45°, the plain step stops short; the slide covers the whole Δt, moving along x
+    as far as the shaped velocity's tangential part goes, and loses no more than θ of the clearance."""
+    wall = HalfSpace([0.0, 1.0], 0.0)
+    x = torch.tensor([[0.0, 0.01]], dtype=F64)
+    v = torch.tensor([[10.0, -10.0]], dtype=F64)
+    plain = CASF(wall, schedule="barrier", beta=0.0)
+    sliding = CASF(wall, schedule="barrier", beta=0.0, slide=True)
+    x_plain, h_plain = plain.euler_step(x, v, 0.1)
+    x_slid, h_slid = sliding.euler_step(x, v, 0.1)
+    shaped = plain(x, v)
+    assert h_plain[0] < 0.05 and h_slid[0] == pytest.approx(0.1)
+    assert x_slid[0, 0] == pytest.approx(0.1 * shaped[0, 0].item())  # the tangential part runs for the whole Δt
+    assert x_slid[0, 1] == pytest.approx(x_plain[0, 1].item())  # the normal part only for the safe h
+    assert x_slid[0, 1] >= (1 - STEP_FRACTION) * 0.01 - 1e-15
+    assert x_slid[0, 0] > 2 * x_plain[0, 0]
+
+
+def test_the_slide_changes_nothing_where_the_step_is_not_cut():
+    sphere = Sphere([0.0, 0.0], 0.5)
+    g = torch.Generator().manual_seed(1)
+    x = torch.randn(500, 2, generator=g, dtype=F64) * 3.0
+    x = x[sphere(x) > 0.5]
+    v = torch.randn(x.shape, generator=g, dtype=F64) * 0.1
+    a, ha = CASF(sphere, schedule="barrier").euler_step(x, v, 0.01)
+    b, hb = CASF(sphere, schedule="barrier", slide=True).euler_step(x, v, 0.01)
+    assert (ha == 0.01).all() and torch.equal(a, b) and torch.equal(ha, hb)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.sampled_from([2, 3, 7]), st.integers(1, 6), st.integers(0, 2**31 - 1), st.floats(-0.8, 1.0), st.booleans())
+def test_a_slid_step_keeps_every_convex_constraint_as_the_plain_step_does(dim, k, seed, beta, directional):
+    """Random spheres and a half-space, fast pushes: the slid step is at least the plain step's length, at most Δt,
+    and every constraint keeps d⁺ >= (1 − θ) d (the plain step's guarantee)."""
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.randn(k, dim, generator=g, dtype=F64)
+    radii = 0.2 + 0.3 * torch.rand(k, generator=g, dtype=F64)
+    normal = torch.nn.functional.normalize(torch.randn(dim, generator=g, dtype=F64), dim=0)
+    fields = [Sphere(centres, radii), HalfSpace(normal.tolist(), -2.0)]
+    x = torch.randn(256, dim, generator=g, dtype=F64) * 1.5
+    plain = CASF(fields, schedule="barrier", beta=beta, directional=directional)
+    d0 = plain.constraints(x)[0]
+    keep = (d0 > 0.01).all(-1)
+    x, d0 = x[keep], d0[keep]
+    v = 20.0 * torch.randn(x.shape, generator=g, dtype=F64)
+    _, h_plain = plain.euler_step(x, v, 0.1)
+    slid, h = CASF(fields, schedule="barrier", beta=beta, directional=directional, slide=True).euler_step(x, v, 0.1)
+    assert (h >= h_plain).all() and (h <= 0.1 + 1e-15).all()
+    assert (plain.constraints(slid)[0] >= (1 - STEP_FRACTION) * d0 - 1e-12).all()
+
+
+def test_sliding_rollouts_stay_outside_and_advance_further_than_plain_ones():
+    """500 rollouts spiralled fast (inward and sideways) into a sphere beside another sphere and a box, one Euler pass
+    per step (a real-time budget): none enters with the slide, and they travel further round the sphere they press on
+    (the plain barrier's cut steps leave the rest of their time unspent)."""
+    g = torch.Generator().manual_seed(7)
+    obstacles = [Sphere(torch.tensor([[0.0, 0.0], [1.2, 0.4]], dtype=F64), torch.tensor([0.5, 0.3], dtype=F64)),
+                 Box([-0.6, 1.2], [0.3, 0.2])]
+    angle = 2 * torch.pi * torch.rand(500, generator=g, dtype=F64)
+    start = (0.52 + 0.2 * torch.rand(500, generator=g, dtype=F64))[:, None] * torch.stack([angle.cos(), angle.sin()], -1)
+    start = start[(CASF(obstacles).constraints(start)[0] > 0.01).all(-1)]
+
+    def spiral(a, t):
+        inward = torch.nn.functional.normalize(-a, dim=-1)
+        return 20.0 * torch.nn.functional.normalize(inward + 0.3 * torch.stack([-inward[:, 1], inward[:, 0]], -1), dim=-1)
+    travelled = {}
+    for slide in (False, True):
+        shaper = CASF(obstacles, schedule="barrier", beta=0.0, margin=1e-9, slide=slide)
+        x = start.clone()
+        path = torch.zeros(len(x), dtype=F64)
+        for _ in range(100):
+            x_next = handler_euler(spiral, shaper, x, 0.0, 0.01, max_substeps=1)
+            path += (x_next - x).norm(dim=-1)
+            x = x_next
+            assert (shaper.constraints(x)[0] > 0).all()
+        travelled[slide] = path
+    assert len(start) > 300
+    assert travelled[True].mean() > 1.5 * travelled[False].mean(), (travelled[True].mean(), travelled[False].mean())
+
+
+def test_slide_needs_the_barrier_schedule():
+    with pytest.raises(ValueError, match="needs schedule='barrier'"):
+        CASF(Sphere([0.0, 0.0], 0.5), schedule="paper", slide=True)
