@@ -92,6 +92,32 @@ def test_sliding_rollouts_stay_outside_and_advance_further_than_plain_ones():
     assert travelled[True].mean() > 1.5 * travelled[False].mean(), (travelled[True].mean(), travelled[False].mean())
 
 
+def test_a_weighted_slide_is_the_closest_tangent_velocity_in_its_metric():
+    """With a metric W the slide's velocity has no approach to the binding wall and is W-closer to ṽ than the
+    orthogonal tangent (the arm's W = J_eeᵀ J_ee + ε I: the hand moves least)."""
+    weight = torch.diag(torch.tensor([1.0, 1.0, 100.0], dtype=F64))
+
+    class Weighted(CASF):
+        def _slide_weight_t(self, xt):
+            return weight.expand(xt.shape[1], 3, 3)
+    normal = torch.nn.functional.normalize(torch.tensor([1.0, 0.0, 1.0], dtype=F64), dim=0)
+    wall = HalfSpace(normal.tolist(), 0.0)
+    x = 0.01 * normal[None]
+    v = torch.tensor([[-10.0, 3.0, -10.0]], dtype=F64)
+    plain, weighted = (cls(wall, schedule="barrier", beta=0.0, slide=True) for cls in (CASF, Weighted))
+    shaped = plain(x, v)[0]
+    (x_p, h_p), (x_w, h_w) = plain.euler_step(x, v, 0.1), weighted.euler_step(x, v, 0.1)
+    assert h_p[0] == pytest.approx(0.1) and h_w[0] == pytest.approx(0.1)
+    _, h_cut = CASF(wall, schedule="barrier", beta=0.0).euler_step(x, v, 0.1)
+    # both keep the wall's first-order loss to the cut step's: the slides have no approach
+    for end in (x_p, x_w):
+        assert float(end[0] @ normal) == pytest.approx(float(x[0] @ normal + h_cut[0] * shaped @ normal), rel=1e-9)
+    s = 0.1 - h_cut[0]
+    slid_p, slid_w = (x_p[0] - x[0] - h_cut[0] * shaped) / s, (x_w[0] - x[0] - h_cut[0] * shaped) / s
+    cost = lambda u: float((u - shaped) @ weight @ (u - shaped))  # noqa: E731
+    assert cost(slid_w) < 0.5 * cost(slid_p)
+
+
 def test_slide_needs_the_barrier_schedule():
     with pytest.raises(ValueError, match="needs schedule='barrier'"):
         CASF(Sphere([0.0, 0.0], 0.5), schedule="paper", slide=True)

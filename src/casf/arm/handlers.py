@@ -35,12 +35,17 @@ from casf.robots.scene import scene_fields
 # 0.1 24 / 23 (with the Panda's earlier policy 0.01 had been the better: 5 / 7 against 3 / 3 at 0.05, above).
 # Not for the saw and the hammer (their policies unchanged; Panda body, 24 episodes, α0 = 0.01 → 0.1): saw 18 / 23 →
 # 21 / 20, hammer 23 / 24 → 11 / 22.
-# The slide (CASF's ``slide``: a cut Euler step spends its remaining time along the constraint that cut it) on every
-# task: seeds 200,000+, body, 8 episodes per (robot, task), barrier / directional, one process alternating per episode,
-# Euler passes per control step without → with it: Panda pillar 1.06 / 1.07 → 1.05 / 1.06, hammer 1.27 / 1.23 → 1.07 /
-# 1.07, saw 1.20 / 1.13 → 1.05 / 1.05, shelf 1.14 / 1.04 → 1.02 / 1.02; UR5e pillar 1.40 / 1.52 → 1.09 / 1.09, hammer
-# 2.35 / 2.34 → 1.16 / 1.15, saw 2.13 / 2.14 → 1.23 / 1.50, shelf 1.02 / 1.11 → 1.01 / 1.02; successes the same in 14 of
-# the 16 pairs (Panda hammer directional 8 → 7 of 8, Panda shelf barrier 6 → 8), no collisions.
+# The slide (CASF's ``slide``: a cut Euler step spends its remaining time along the constraint that cut it, in
+# PullbackCASF the tangent velocity that moves the hand least) on every task. Seeds 200,000+, body, 8 episodes per
+# (robot, task), barrier / directional, one process alternating per episode, Euler passes per control step without →
+# with the (orthogonal) slide: Panda pillar 1.06 / 1.07 → 1.05 / 1.06, hammer 1.27 / 1.23 → 1.07 / 1.07, saw 1.20 /
+# 1.13 → 1.05 / 1.05, shelf 1.14 / 1.04 → 1.02 / 1.02; UR5e pillar 1.40 / 1.52 → 1.09 / 1.09, hammer 2.35 / 2.34 →
+# 1.16 / 1.15, saw 2.13 / 2.14 → 1.23 / 1.50, shelf 1.02 / 1.11 → 1.01 / 1.02, successes the same in 14 of 16 pairs.
+# The benchmark's hammer seeds then showed the orthogonal slide moving the hand off the nail (directional: Panda 3 and
+# UR5e `body-avoidable` 3 episodes lost), hence the hand's metric; chosen on 24 tuning episodes (seeds 200,000+,
+# successes barrier / directional, none → orthogonal slide → hand's metric): Panda hammer 23 / 24 → 23 / 23 → 24 / 24,
+# Panda saw 18 / 23 → 22 / 23 → 21 / 23, UR5e `body-avoidable` hammer 15 / 24 → 24 / 21 → 22 / 23, saw 18 / 23 →
+# 18 / 23 → 18 / 23: 168 → 177 → 178 of 192, no collisions.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.1, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}

@@ -234,13 +234,17 @@ class CASF(ConstraintHandler):
     def _slide_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
         """Batch last: (x + h u + s u′ (D, B), h + s (B)) with the slide of :func:`casf.shaping.steps.slide`; checked
         rows are evaluated at the end and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
-        s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION)
+        s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION, self._slide_weight_t(xt))
         x_next = xt + h * ut + s * along
         if rows.checked is not None and bool((s > 0).any()):
             failed = self._check_end_t(x_next, rows, h + s, approach_rounding(vt))[1]
             s = torch.where(failed, torch.zeros_like(s), s)
             x_next = xt + h * ut + s * along
         return x_next, h + s
+
+    def _slide_weight_t(self, xt: Tensor) -> Tensor | None:
+        """The metric W (B, D, D) in which the slide is the closest tangent velocity (None: the identity)."""
+        return None
 
     def _check_end_t(self, x_next: Tensor, rows: ConstraintRows, h: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
         """The checked distances' losses (C, B) over a step of length h (B) that ends at x_next (D, B), and per sample (B)

@@ -75,6 +75,7 @@ from casf.shaping.casf import CASF, DEFAULTS
 
 PULLBACKS = ("normal", "full")
 ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse (escape and tracking)
+SLIDE_DAMPING = 0.1  # m/rad: ε = this² in the slide's metric W = J_eeᵀ J_ee + ε I (the hand moves least)
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
 
 
@@ -174,6 +175,13 @@ class PullbackCASF(CASF):
             if self.directional:
                 rho, c = self._gains_t(terms, self._gate(rows, vt))
         return self._solve(vt, rows.n, rho, c), rows
+
+    def _slide_weight_t(self, xt: torch.Tensor) -> torch.Tensor:
+        """W = J_eeᵀ J_ee + ε I (B, Q, Q): the slide takes the approach out where it moves the hand least (the
+        plain tangent step moves it by −(m·q̇) J_ee m, which took the hand off the hammer's nail)."""
+        _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
+        eye = torch.eye(jac.shape[-1], dtype=jac.dtype, device=jac.device)
+        return jac.mT @ jac + SLIDE_DAMPING**2 * eye
 
     def _escape_t(self, vt: torch.Tensor, jac: torch.Tensor, m: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
         """γ ‖v‖ ρ_max N_ee p̂ (Q, B) from v (Q, B), the end-effector Jacobian (B, 3, Q), the pair rows' normals m (P, Q, B)

@@ -74,12 +74,15 @@ def step_bound(rows: ConstraintRows, ut: Tensor, vt: Tensor, theta: float, curva
     return bound
 
 
-def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, theta: float) -> tuple[Tensor, Tensor]:
+def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, theta: float,
+          weight: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The rest of a step cut short, spent along the constraint that cut it: (s (B), u′ (D, B)).
 
     After the first-order safe step h u (h < Δt), the binding row k* = argmin_k of the rows' bounds
     loses θ d_k*⁺ of its clearance and every other row less. The slide moves along that row's
-    tangent plane, u′ = u − (n_k*·u) n_k* (its first-order approach is 0), for the longest s <= Δt − h
+    tangent plane: u′ = u − (n·u) / (nᵀW⁻¹n) W⁻¹n, n = n_k*, the velocity closest to u in the metric
+    W (B, D, D) SPD (default I: u′ = u − (n·u) n) whose first-order approach to k* is 0; for an arm,
+    W = J_eeᵀ J_ee + ε I takes the approach out where it moves the hand least. It runs for the longest s <= Δt − h
     at which every other row (and the far term) still keeps, at first order,
 
         h a_k + s b_k <= θ d_k⁺,   b_k = −rate_k n_k·u′,
@@ -93,7 +96,11 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     approach = approach_speeds(rows, ut, tol)  # (R, B)
     binding = row_step_bounds(rows.d, approach, None, theta).argmin(0)  # (B,)
     normal = rows.n.gather(0, binding[None, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
-    along = ut - (normal * ut).sum(0, keepdim=True) * normal
+    if weight is None:
+        along = ut - (normal * ut).sum(0, keepdim=True) * normal
+    else:
+        towards = torch.linalg.solve(weight, normal.T.unsqueeze(-1)).squeeze(-1).T  # W⁻¹n (D, B)
+        along = ut - (normal * ut).sum(0, keepdim=True) / (normal * towards).sum(0, keepdim=True) * towards
     departure = approach_speeds(rows, along, tol).scatter(0, binding[None], 0.0)  # b, 0 on k* by construction
     room = (theta * rows.d.clamp_min(0.0) - h * approach.clamp_min(0.0)).clamp_min(0.0)
     s = torch.minimum(dt - h, row_step_bounds(room, departure, None, 1.0).amin(0))
