@@ -85,7 +85,8 @@ class PullbackCASF(CASF):
     Args:
         robot: a :class:`casf.Robot`.
         fields: workspace obstacles (3-D fields, world metres).
-        schedule, directional, margin, gate_width, tangent_floor, slide, compile: as :class:`casf.CASF`.
+        schedule, directional, margin, gate_width, tangent_floor, compile: as :class:`casf.CASF`.
+        slide: as :class:`casf.CASF`, the slide's velocity the closest in the hand's metric J_eeᵀ J_ee + ε I.
         kappa, alpha, beta: the workspace rows' influence (1/m²), stiffness (α, or α0 in metres
             for the barrier) and tangent stiffness; None takes the defaults (κ = 100: w = 1/2
             at 8 cm; barrier α0 = 0.05, paper α = 20; β = 0).
