@@ -114,7 +114,9 @@ def test_a_weighted_slide_is_the_closest_tangent_velocity_in_its_metric():
         assert float(end[0] @ normal) == pytest.approx(float(x[0] @ normal + h_cut[0] * shaped @ normal), rel=1e-9)
     s = 0.1 - h_cut[0]
     slid_p, slid_w = (x_p[0] - x[0] - h_cut[0] * shaped) / s, (x_w[0] - x[0] - h_cut[0] * shaped) / s
-    cost = lambda u: float((u - shaped) @ weight @ (u - shaped))  # noqa: E731
+
+    def cost(u):
+        return float((u - shaped) @ weight @ (u - shaped))
     assert cost(slid_w) < 0.5 * cost(slid_p)
 
 
