@@ -220,27 +220,25 @@ class CASF(ConstraintHandler):
         xt, vt = _batch_last(x), _batch_last(v)
         ut, rows = self._shaped_t(xt, vt)
         h = dt
-        x_next = None
         if self.schedule == "barrier":
             h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
             if rows.checked is not None:
                 h = self._check_step_t(xt, ut, vt, rows, h)
-            if self.slide and bool((h < dt).any()):
-                x_next, h = self._slide_t(xt, ut, vt, rows, h, dt)
-        if x_next is None:
-            x_next = xt + h * ut
+        x_next = xt + h * ut
+        if self.slide and bool((h < dt).any()):  # slide implies the barrier schedule
+            s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt)
+            x_next, h = x_next + s * along, h + s
         return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
 
-    def _slide_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor, dt: Tensor) -> tuple[Tensor, Tensor]:
-        """Batch last: (x + h u + s u′ (D, B), h + s (B)) with the slide of :func:`casf.shaping.steps.slide`; checked
-        rows are evaluated at the end and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
+    def _slide_t(self, xt: Tensor, x_next: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
+                 dt: Tensor) -> tuple[Tensor, Tensor]:
+        """Batch last: the slide (s (B), u′ (D, B)) of :func:`casf.shaping.steps.slide` after the cut step x → x_next (D, B);
+        checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
         s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION, self._slide_weight_t(xt))
-        x_next = xt + h * ut + s * along
         if rows.checked is not None and bool((s > 0).any()):
-            failed = self._check_end_t(x_next, rows, h + s, approach_rounding(vt))[1]
+            failed = self._check_end_t(x_next + s * along, rows, h + s, approach_rounding(vt))[1]
             s = torch.where(failed, torch.zeros_like(s), s)
-            x_next = xt + h * ut + s * along
-        return x_next, h + s
+        return s, along
 
     def _slide_weight_t(self, xt: Tensor) -> Tensor | None:
         """The metric W (B, D, D) in which the slide is the closest tangent velocity (None: the identity)."""
