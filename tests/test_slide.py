@@ -1,5 +1,7 @@
 """The barrier's slide: a step cut short goes on along the constraint that cut it, with the plain step's guarantee."""
 
+from unittest import mock
+
 import pytest
 import torch
 from hypothesis import given, settings
@@ -7,6 +9,7 @@ from hypothesis import strategies as st
 
 from casf import CASF, Box, HalfSpace, Sphere
 from casf.integrators import handler_euler
+from casf.shaping import steps
 from casf.shaping.casf import STEP_FRACTION
 
 F64 = torch.float64
@@ -41,11 +44,68 @@ def test_the_slide_changes_nothing_where_the_step_is_not_cut():
     assert (ha == 0.01).all() and torch.equal(a, b) and torch.equal(ha, hb)
 
 
+def test_pressed_into_a_corner_the_slide_runs_along_the_edge():
+    """Pushed into the edge of x >= 0 and y >= 0 and along it: a slide along the first wall is stopped by the second;
+    with both walls in its plane it covers the whole Δt along the edge, and neither wall loses more than θ."""
+    walls = [HalfSpace([1.0, 0.0, 0.0], 0.0), HalfSpace([0.0, 1.0, 0.0], 0.0)]
+    x = torch.tensor([[0.01, 0.02, 0.0]], dtype=F64)
+    v = torch.tensor([[-10.0, -10.0, 5.0]], dtype=F64)
+    plain = CASF(walls, schedule="barrier", beta=0.0)
+    sliding = CASF(walls, schedule="barrier", beta=0.0, slide=True)
+    _, h_cut = plain.euler_step(x, v, 0.1)
+    with mock.patch.object(steps, "SLIDE_ROWS", 1):
+        _, h_one = sliding.euler_step(x, v, 0.1)
+    x_two, h_two = sliding.euler_step(x, v, 0.1)
+    assert h_cut[0] < h_one[0] < 0.09 and h_two[0] == pytest.approx(0.1)
+    assert x_two[0, 2] == pytest.approx(0.1 * plain(x, v)[0, 2].item())  # along the edge for the whole Δt
+    assert (x_two[0, :2] >= (1 - STEP_FRACTION) * x[0, :2] - 1e-15).all()
+
+
+def test_a_longer_slide_along_an_edge_does_not_win_by_dropping_the_motion():
+    """Cut by x >= 0 while moving fast towards y >= 0 (still far) and slowly along z: the slide along the first wall
+    goes far in y before the second wall stops it; the edge's slide would run the whole Δt but only along the slow z.
+    The slide that goes furthest the way ṽ asks (s ‖ṽ′‖²) is kept: the one-row slide, exactly."""
+    walls = [HalfSpace([1.0, 0.0, 0.0], 0.0), HalfSpace([0.0, 1.0, 0.0], 0.0)]
+    x = torch.tensor([[0.01, 0.5, 0.0]], dtype=F64)
+    v = torch.tensor([[-10.0, -10.0, 0.1]], dtype=F64)
+    sliding = CASF(walls, schedule="barrier", beta=0.0, slide=True)
+    with mock.patch.object(steps, "SLIDE_ROWS", 1):
+        x_one, h_one = sliding.euler_step(x, v, 0.1)
+    x_two, h_two = sliding.euler_step(x, v, 0.1)
+    assert h_one[0] < 0.09 and torch.equal(x_two, x_one) and torch.equal(h_two, h_one)
+    assert x_two[0, 1] < 0.1  # it went most of the way to the second wall
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 7), st.integers(1, 3), st.integers(0, 2**31 - 1), st.booleans())
+def test_project_out_is_the_closest_velocity_on_the_rows_tangent_plane(dim, m, seed, weighted):
+    """Row by row, u′ equals u − W⁻¹N (NᵀW⁻¹N)⁻¹ Nᵀu: no approach to any row, the W-closest such velocity; a row
+    parallel to one already out changes nothing."""
+    m = min(m, dim - 1)
+    g = torch.Generator().manual_seed(seed)
+    normals = torch.nn.functional.normalize(torch.randn(4, m, dim, generator=g, dtype=F64), dim=-1)  # (B, m, D)
+    u = torch.randn(4, dim, generator=g, dtype=F64)
+    a = torch.randn(4, dim, dim, generator=g, dtype=F64)
+    weight = a @ a.mT + 0.1 * torch.eye(dim, dtype=F64) if weighted else None
+    w = weight if weighted else torch.eye(dim, dtype=F64).expand(4, dim, dim)
+    basis, along = [], u.T
+    for j in range(m):
+        along = steps.project_out(normals[:, j].T, along, basis, weight)
+    n = normals.mT  # (B, D, m)
+    towards = torch.linalg.solve(w, n)
+    expected = u - (towards @ torch.linalg.solve(n.mT @ towards, n.mT @ u[..., None]))[..., 0]
+    assert torch.allclose(along.T, expected, atol=1e-9 * (1 + u.abs().max()))
+    assert (n.mT @ along.T[..., None]).abs().max() < 1e-9 * (1 + u.abs().max())
+    again = steps.project_out(normals[:, 0].T, along, basis, weight)
+    assert torch.equal(again, along)
+
+
 @settings(max_examples=40, deadline=None)
-@given(st.sampled_from([2, 3, 7]), st.integers(1, 6), st.integers(0, 2**31 - 1), st.floats(-0.8, 1.0), st.booleans())
-def test_a_slid_step_keeps_every_convex_constraint_as_the_plain_step_does(dim, k, seed, beta, directional):
-    """Random spheres and a half-space, fast pushes: the slid step is at least the plain step's length, at most Δt,
-    and every constraint keeps d⁺ >= (1 − θ) d (the plain step's guarantee)."""
+@given(st.sampled_from([2, 3, 7]), st.integers(1, 6), st.integers(0, 2**31 - 1), st.floats(-0.8, 1.0), st.booleans(),
+       st.integers(1, 3))
+def test_a_slid_step_keeps_every_convex_constraint_as_the_plain_step_does(dim, k, seed, beta, directional, rows):
+    """Random spheres and a half-space, fast pushes, slides along 1–3 rows: the slid step is at least the plain step's
+    length, at most Δt, and every constraint keeps d⁺ >= (1 − θ) d (the plain step's guarantee)."""
     g = torch.Generator().manual_seed(seed)
     centres = torch.randn(k, dim, generator=g, dtype=F64)
     radii = 0.2 + 0.3 * torch.rand(k, generator=g, dtype=F64)
@@ -58,7 +118,8 @@ def test_a_slid_step_keeps_every_convex_constraint_as_the_plain_step_does(dim, k
     x, d0 = x[keep], d0[keep]
     v = 20.0 * torch.randn(x.shape, generator=g, dtype=F64)
     _, h_plain = plain.euler_step(x, v, 0.1)
-    slid, h = CASF(fields, schedule="barrier", beta=beta, directional=directional, slide=True).euler_step(x, v, 0.1)
+    with mock.patch.object(steps, "SLIDE_ROWS", rows):
+        slid, h = CASF(fields, schedule="barrier", beta=beta, directional=directional, slide=True).euler_step(x, v, 0.1)
     assert (h >= h_plain).all() and (h <= 0.1 + 1e-15).all()
     assert (plain.constraints(slid)[0] >= (1 - STEP_FRACTION) * d0 - 1e-12).all()
 

@@ -65,9 +65,10 @@ class CASF(ConstraintHandler):
     is max(α, β) (the normal direction is never softer than the tangent ones).
 
     ``slide=True`` (beyond the paper; barrier schedule): an Euler step that the bound cuts short
-    spends the rest of its time along the tangent plane of the constraint that cut it
-    (:func:`casf.shaping.steps.slide`), with the same guarantee. Without it the rest of the
-    step is left to further sub-steps, each as short when the state presses on a constraint.
+    spends the rest of its time along the tangent plane of the constraint that cut it, and of the
+    one that would stop that slide (:func:`casf.shaping.steps.slide`), with the same guarantee.
+    Without it the rest of the step is left to further sub-steps, each as short when the state
+    presses on a constraint.
 
     ``directional=True`` (beyond the paper): each constraint's term is gated
     by g(s_k), s_k = −(n_k·v)/‖v‖ the cosine of the approach angle

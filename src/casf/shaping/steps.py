@@ -15,7 +15,8 @@ Approach speeds below τ = ``ROUNDING`` eps ‖v‖ count as rounding: exact blo
 a = 0, but n·M⁻¹v rounds to ±eps ‖v‖ (so a step may sink by h τ at most).
 
 A step cut short (h < Δt) may spend the rest of its time sliding (:func:`slide`): along the
-tangent plane of the row that cut it, with every other row kept by the same first-order bound.
+tangent plane of the row that cut it (and of the row that stops that slide), with every other row
+kept by the same first-order bound.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from torch import Tensor
 from casf.fields import ConstraintRows
 
 ROUNDING = 256  # τ / (eps ‖v‖)
+SLIDE_ROWS = 2  # most rows a slide moves along at once: the one that cut the step and the one that stops the slide
+SLIDE_PARALLEL = 1e-3  # a row joins the slide's plane only if sin² of its W-angle to the plane exceeds this
 
 
 def approach_rounding(vt: Tensor) -> Tensor:
@@ -74,39 +77,80 @@ def step_bound(rows: ConstraintRows, ut: Tensor, vt: Tensor, theta: float, curva
     return bound
 
 
+def project_out(normal: Tensor, ut: Tensor, basis: list[tuple[Tensor, Tensor, Tensor]],
+                weight: Tensor | None = None) -> Tensor:
+    """Take a row's first-order approach out of u (D, B), keeping the rows already in ``basis`` out: u′ (D, B).
+
+    With W (B, D, D) SPD (None: the identity) and the rows' normals N, u′ = u − W⁻¹N (NᵀW⁻¹N)⁻¹ Nᵀu is
+    the velocity closest to u in the metric W with Nᵀu′ = 0. One row at a time, by Gram–Schmidt in the
+    inner product ⟨a, b⟩ = aᵀW⁻¹b: ñ = n − Σ_j ñ_j ⟨ñ_j, n⟩ / ⟨ñ_j, ñ_j⟩, t̃ = W⁻¹ñ, and
+
+        u′ = u − t̃ (ñ·u) / (ñ·t̃),
+
+    which keeps every earlier ñ_j·u′ = 0 (⟨ñ_j, ñ⟩ = 0). ``basis`` holds (ñ_j, t̃_j, ñ_j·t̃_j) and gains the
+    new row's; a row whose ñ·t̃ is below ``SLIDE_PARALLEL`` of n·W⁻¹n (nearly parallel to the earlier ones:
+    their tangent plane already keeps it, or a corridor leaves no direction) changes nothing. Shapes:
+    normal (D, B).
+    """
+    towards = normal if weight is None else torch.linalg.solve(weight, normal.T.unsqueeze(-1)).squeeze(-1).T
+    full = (normal * towards).sum(0)  # nᵀW⁻¹n (B,)
+    for n_j, t_j, g_j in basis:
+        c = (t_j * normal).sum(0) / g_j
+        normal, towards = normal - c * n_j, towards - c * t_j
+    gram = (normal * towards).sum(0)
+    kept = gram > SLIDE_PARALLEL * full
+    gram = torch.where(kept, gram, torch.full_like(gram, float("inf")))
+    basis.append((normal, towards, gram))
+    return ut - (normal * ut).sum(0) / gram * towards
+
+
 def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, theta: float,
           weight: Tensor | None = None) -> tuple[Tensor, Tensor]:
-    """The rest of a step cut short, spent along the constraint that cut it: (s (B), u′ (D, B)).
+    """The rest of a step cut short, spent along the constraints that cut and stop it: (s (B), u′ (D, B)).
 
     After the first-order safe step h u (h < Δt), the binding row k* = argmin_k of the rows' bounds
-    loses θ d_k*⁺ of its clearance and every other row less. The slide moves along that row's
-    tangent plane: u′ = u − (n·u) / (nᵀW⁻¹n) W⁻¹n, n = n_k*, the velocity closest to u in the metric
-    W (B, D, D) SPD (default I: u′ = u − (n·u) n) whose first-order approach to k* is 0; for an arm,
-    W = J_eeᵀ J_ee + ε I takes the approach out where it moves the hand least. It runs for the longest s <= Δt − h
-    at which every other row (and the far term) still keeps, at first order,
+    loses θ d_k*⁺ of its clearance and every other row less. The slide moves along the tangent plane
+    of an active set A of rows, u′ = :func:`project_out` (the velocity closest to u in the
+    metric W (B, D, D) SPD, default I, whose first-order approach to every row of A is 0; for an arm,
+    W = J_eeᵀ J_ee + ε I takes the approach out where it moves the hand least). It runs for the
+    longest s <= Δt − h at which every other row (and the far term) still keeps, at first order,
 
         h a_k + s b_k <= θ d_k⁺,   b_k = −rate_k n_k·u′,
 
     so x⁺ = x + h u + s u′ keeps every convex constraint at d_k(x⁺) >= d_k − h a_k − s b_k >= (1 − θ) d_k,
-    the plain step's guarantee (a convex distance lies above its tangent). The curvature terms are
-    dropped: rows that have them (a robot's body points) are checked at the step's end by the caller.
-    Where h = Δt, or nothing approaches, s = 0. Shapes: ut, vt (D, B), h, dt (B,).
+    the plain step's guarantee (a convex distance lies above its tangent; b_k = 0 on A, and a row
+    nearly parallel to A's plane stays out of it with its own b_k). A starts as {k*}; while a row
+    stops the slide before Δt, that row joins A (up to ``SLIDE_ROWS`` rows: an arm pressed between two
+    obstacles, or on an obstacle and a joint limit, slides along both), and the slide that goes
+    furthest the way u asks is kept: the largest ⟨s u′, u⟩_W = s ‖u′‖²_W (u′ is u's W-projection), so
+    a longer slide along an edge does not win by dropping most of u (a hammer's strike). The curvature terms are dropped: rows that have them (a robot's body points) are
+    checked at the step's end by the caller. Where h = Δt, or nothing approaches, s = 0. Shapes: ut,
+    vt (D, B), h, dt (B,).
     """
     tol = approach_rounding(vt)
     approach = approach_speeds(rows, ut, tol)  # (R, B)
-    binding = row_step_bounds(rows.d, approach, None, theta).argmin(0)  # (B,)
-    normal = rows.n.gather(0, binding[None, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
-    if weight is None:
-        along = ut - (normal * ut).sum(0, keepdim=True) * normal
-    else:
-        towards = torch.linalg.solve(weight, normal.T.unsqueeze(-1)).squeeze(-1).T  # W⁻¹n (D, B)
-        along = ut - (normal * ut).sum(0, keepdim=True) / (normal * towards).sum(0, keepdim=True) * towards
-    departure = approach_speeds(rows, along, tol).scatter(0, binding[None], 0.0)  # b, 0 on k* by construction
     room = (theta * rows.d.clamp_min(0.0) - h * approach.clamp_min(0.0)).clamp_min(0.0)
-    s = torch.minimum(dt - h, row_step_bounds(room, departure, None, 1.0).amin(0))
-    if rows.far is not None:
-        d_far, lever = rows.far
-        room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
-        s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
+    active = row_step_bounds(rows.d, approach, None, theta).argmin(0)[None]  # (m, B), k* first
+    best_s, best_along, best_progress = torch.zeros_like(h), ut, torch.zeros_like(h)
+    along, basis = ut, []
+    for m in range(1, SLIDE_ROWS + 1):
+        normal = rows.n.gather(0, active[-1][None, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
+        along = project_out(normal, along, basis, weight)
+        kept = torch.stack([g.isfinite() for _, _, g in basis]).to(ut.dtype)  # (m, B): rows in u′'s plane
+        on_plane = torch.zeros_like(approach).scatter_reduce(0, active, kept, reduce="amax") > 0
+        departure = approach_speeds(rows, along, tol).masked_fill(on_plane, 0.0)  # b, 0 on the plane by construction
+        bounds = row_step_bounds(room, departure, None, 1.0)  # (R, B)
+        s = torch.minimum(dt - h, bounds.amin(0))
+        if rows.far is not None:
+            d_far, lever = rows.far
+            room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
+            s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
+        metric_along = along if weight is None else (weight @ along.T.unsqueeze(-1)).squeeze(-1).T  # W u′
+        progress = s * (along * metric_along).sum(0)  # ⟨s u′, u⟩_W = s ‖u′‖²_W
+        better = progress > best_progress
+        best_progress = torch.where(better, progress, best_progress)
+        best_s, best_along = torch.where(better, s, best_s), torch.where(better, along, best_along)
+        if m < SLIDE_ROWS:
+            active = torch.cat([active, bounds.argmin(0)[None]])
     moving = (h < dt) & (approach > 0).any(0)
-    return torch.where(moving, s.clamp_min(0.0), torch.zeros_like(s)), along
+    return torch.where(moving, best_s, torch.zeros_like(best_s)), best_along
