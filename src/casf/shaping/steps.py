@@ -121,9 +121,9 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     the plain step's guarantee (a convex distance lies above its tangent; b_k = 0 on A, and a row
     nearly parallel to A's plane stays out of it with its own b_k). A starts as {k*}; while a row
     stops the slide before Δt, that row joins A (up to ``SLIDE_ROWS`` rows: an arm pressed between two
-    obstacles, or on an obstacle and a joint limit, slides along both), and the slide that goes
-    furthest the way u asks is kept: the largest ⟨s u′, u⟩_W = s ‖u′‖²_W (u′ is u's W-projection), so
-    a longer slide along an edge does not win by dropping most of u (a hammer's strike). The curvature terms are dropped: rows that have them (a robot's body points) are
+    obstacles, or on an obstacle and a joint limit, slides along both), and it replaces k*'s own slide
+    where it goes further the way u asks: a larger ⟨s u′, u⟩_W = s ‖u′‖²_W (u′ is u's W-projection),
+    so a longer slide along an edge does not win by dropping most of u (a hammer's strike). The curvature terms are dropped: rows that have them (a robot's body points) are
     checked at the step's end by the caller. Where h = Δt, or nothing approaches, s = 0. Shapes: ut,
     vt (D, B), h, dt (B,).
     """
@@ -147,7 +147,7 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
             s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
         metric_along = along if weight is None else (weight @ along.T.unsqueeze(-1)).squeeze(-1).T  # W u′
         progress = s * (along * metric_along).sum(0)  # ⟨s u′, u⟩_W = s ‖u′‖²_W
-        better = progress > best_progress
+        better = progress > best_progress if m > 1 else torch.ones_like(h, dtype=torch.bool)  # k*'s own slide first
         best_progress = torch.where(better, progress, best_progress)
         best_s, best_along = torch.where(better, s, best_s), torch.where(better, along, best_along)
         if m < SLIDE_ROWS:
