@@ -46,13 +46,17 @@ from casf.robots.scene import scene_fields
 # successes barrier / directional, none → orthogonal slide → hand's metric): Panda hammer 23 / 24 → 23 / 23 → 24 / 24,
 # Panda saw 18 / 23 → 22 / 23 → 21 / 23, UR5e `body-avoidable` hammer 15 / 24 → 24 / 21 → 22 / 23, saw 18 / 23 →
 # 18 / 23 → 18 / 23: 168 → 177 → 178 of 192, no collisions.
-# The slide along two rows (casf.shaping.steps.SLIDE_ROWS = 2: the row that cut the step and the one that stops its
-# slide) against one, the same protocol, 24 episodes (Panda body, UR5e body-avoidable), successes barrier /
-# directional, one row → two: Panda pillar 18 / 21 → 18 / 21, hammer 24 / 24 → 24 / 24, saw 21 / 23 → 21 / 23, shelf
-# 24 / 23 → 24 / 23; UR5e pillar 20 / 20 → 20 / 20, hammer 22 / 23 → 20 / 23, saw 18 / 23 → 18 / 23, shelf 24 / 23 →
-# 24 / 23: 351 → 349 of 384, no collisions; what it buys is time where the arm is held (UR5e body, 8 episodes, Euler
-# passes per control step: saw 1.21 / 1.46 → 1.04 / 1.04, hammer 1.16 / 1.22 → 1.11 / 1.11; three rows 1.03 / 1.03
-# and 1.09 / 1.09, their medians slower).
+# The slide along two rows (casf.shaping.steps.SLIDE_ROWS = 2: where the row that stops the binding row's slide short
+# joins it), the same protocol, 24 episodes (Panda body, UR5e body-avoidable), successes barrier / directional.
+# Kept where it is the longer slide: one row → two, Panda pillar 18 / 21 → 18 / 21, hammer 24 / 24 → 24 / 24, saw
+# 21 / 23 → 21 / 23, shelf 24 / 23 → 24 / 23; UR5e pillar 20 / 20 → 20 / 20, hammer 22 / 23 → 20 / 23, saw 18 / 23 →
+# 18 / 23, shelf 24 / 23 → 24 / 23 (351 → 349 of 384): on the UR5e hammer's lost episodes the hand stopped 2.3–2.6
+# cm above the nail, the edge's slide having run the whole step without the strike's downward motion. Kept where
+# it goes further the way ṽ asks (s ‖ṽ′‖²_W, the rule in steps.slide): Panda saw 21 / 23 → 22 / 23, every other pair
+# unchanged (351 → 352 of 384), no collisions. What it buys is time where the arm is held (UR5e body, 8 episodes,
+# Euler passes per control step, barrier / directional: saw 1.21 / 1.46 → 1.04 / 1.05, hammer 1.16 / 1.22 → 1.12 /
+# 1.12; docs/results/arm_slide_timing.json). Three rows (the longer-slide rule): 1.03 / 1.03 and 1.09 / 1.09
+# against two rows' 1.04 / 1.04 and 1.11 / 1.11, their medians slower — so two.
 BARRIER_ALPHA = {"pillar": 0.05, "shelf": 0.1, "saw": 0.01, "hammer": 0.01}
 ANTICIPATE = {"pillar": 0.0, "shelf": 0.6, "saw": 0.6, "hammer": 0.0}
 TRACK = {"panda": {"pillar": 0.0, "shelf": 1.0, "saw": 1.0, "hammer": 1.0}}

@@ -123,9 +123,10 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     stops the slide before Δt, that row joins A (up to ``SLIDE_ROWS`` rows: an arm pressed between two
     obstacles, or on an obstacle and a joint limit, slides along both), and it replaces k*'s own slide
     where it goes further the way u asks: a larger ⟨s u′, u⟩_W = s ‖u′‖²_W (u′ is u's W-projection),
-    so a longer slide along an edge does not win by dropping most of u (a hammer's strike). The curvature terms are dropped: rows that have them (a robot's body points) are
-    checked at the step's end by the caller. Where h = Δt, or nothing approaches, s = 0. Shapes: ut,
-    vt (D, B), h, dt (B,).
+    so a longer slide along an edge does not win by dropping most of u (a hammer's strike). The
+    curvature terms are dropped: rows that have them (a robot's body points) are checked at the
+    step's end by the caller. Where h = Δt, or nothing approaches, s = 0. Shapes: ut, vt (D, B),
+    h, dt (B,).
     """
     tol = approach_rounding(vt)
     approach = approach_speeds(rows, ut, tol)  # (R, B)
