@@ -76,6 +76,26 @@ def test_a_longer_slide_along_an_edge_does_not_win_by_dropping_the_motion():
     assert x_two[0, 1] < 0.1  # it went most of the way to the second wall
 
 
+@pytest.mark.parametrize("weighted", [False, True])
+def test_a_row_nearly_parallel_to_the_plane_does_not_join_it(weighted):
+    """A second normal 0.01 rad from the first (sin² 1e-4 < SLIDE_PARALLEL) would leave the slide almost no direction
+    and amplify rounding by 1e4: it changes nothing and is marked out of the plane (its Gram entry inf, so the
+    slide bounds it by its own approach); at 0.1 rad (sin² 1e-2) it joins and u′ has no approach to either."""
+    weight = torch.diag(torch.tensor([1.0, 4.0, 2.0], dtype=F64))[None] if weighted else None
+    first = torch.tensor([[0.0], [1.0], [0.0]], dtype=F64)
+    u = torch.tensor([[3.0], [-2.0], [1.0]], dtype=F64)
+    for tilt, joins in ((0.01, False), (0.1, True)):
+        tilted = torch.tensor([[0.0], [torch.cos(torch.tensor(tilt)).item()], [torch.sin(torch.tensor(tilt)).item()]], dtype=F64)
+        basis = []
+        along = steps.project_out(first, u, basis, weight)
+        again = steps.project_out(tilted, along, basis, weight)
+        assert bool(basis[1][2].isfinite().all()) == joins
+        if joins:
+            assert abs(float((tilted * again).sum())) < 1e-12 and abs(float((first * again).sum())) < 1e-12
+        else:
+            assert torch.equal(again, along)
+
+
 @settings(max_examples=60, deadline=None)
 @given(st.integers(2, 7), st.integers(1, 3), st.integers(0, 2**31 - 1), st.booleans())
 def test_project_out_is_the_closest_velocity_on_the_rows_tangent_plane(dim, m, seed, weighted):
