@@ -131,27 +131,27 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     tol = approach_rounding(vt)
     approach = approach_speeds(rows, ut, tol)  # (R, B)
     room = (theta * rows.d.clamp_min(0.0) - h * approach.clamp_min(0.0)).clamp_min(0.0)
-    active = row_step_bounds(rows.d, approach, None, theta).argmin(0)[None]  # (m, B), k* first
+    row = row_step_bounds(rows.d, approach, None, theta).argmin(0)[None]  # (1, B): k* first, then what stops its slide
+    if rows.far is not None:
+        d_far, lever = rows.far
+        room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
     best_s, best_along, best_progress = torch.zeros_like(h), ut, torch.zeros_like(h)
     along, basis = ut, []
+    on_plane = torch.zeros_like(approach, dtype=torch.bool)  # (R, B): the rows u′ has no approach to
     for m in range(1, SLIDE_ROWS + 1):
-        normal = rows.n.gather(0, active[-1][None, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
+        normal = rows.n.gather(0, row[:, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
         along = project_out(normal, along, basis, weight)
-        kept = torch.stack([g.isfinite() for _, _, g in basis]).to(ut.dtype)  # (m, B): rows in u′'s plane
-        on_plane = torch.zeros_like(approach).scatter_reduce(0, active, kept, reduce="amax") > 0
+        on_plane = on_plane.scatter(0, row, on_plane.gather(0, row) | basis[-1][2].isfinite()[None])
         departure = approach_speeds(rows, along, tol).masked_fill(on_plane, 0.0)  # b, 0 on the plane by construction
         bounds = row_step_bounds(room, departure, None, 1.0)  # (R, B)
         s = torch.minimum(dt - h, bounds.amin(0))
         if rows.far is not None:
-            d_far, lever = rows.far
-            room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
             s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
         metric_along = along if weight is None else (weight @ along.T.unsqueeze(-1)).squeeze(-1).T  # W u′
         progress = s * (along * metric_along).sum(0)  # ⟨s u′, u⟩_W = s ‖u′‖²_W
         better = progress > best_progress if m > 1 else torch.ones_like(h, dtype=torch.bool)  # k*'s own slide first
         best_progress = torch.where(better, progress, best_progress)
         best_s, best_along = torch.where(better, s, best_s), torch.where(better, along, best_along)
-        if m < SLIDE_ROWS:
-            active = torch.cat([active, bounds.argmin(0)[None]])
+        row = bounds.argmin(0)[None]
     moving = (h < dt) & (approach > 0).any(0)
     return torch.where(moving, best_s, torch.zeros_like(best_s)), best_along
