@@ -13,6 +13,8 @@ from casf.cli import main
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
     (["bench", "arm", "--policy", "p", "--episodes", "60", "--max-seeds", "50"], "need 1 <= --episodes <= --max-seeds"),
+    (["bench", "arm", "--policy", "p", "--budget-ms", "-1"], "--budget-ms must be >= 0"),
+    (["run", "--policy", "p", "--sim", "--budget-ms", "nan"], "--budget-ms must be >= 0"),
 ])
 def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -157,18 +157,6 @@ def test_shaping_hook_is_called_on_every_integration_step():
 def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
     """A handler that grants a tenth of what is left per sub-step: max_substeps calls per integration step, no more."""
     policy = trained(tiny_config(steps=20))[1].policy
-
-    class Stalling(ConstraintHandler):
-        calls = 0
-
-        def _shape(self, x, v):
-            return v
-
-        def euler_step(self, x, v, dt):
-            Stalling.calls += 1
-            h = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
-            return x + h[..., None] * v, h
-
     obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)
     policy.config.integrator, policy.config.steps_per_action = "euler", 1
     for budget in (1, 3):
@@ -176,6 +164,53 @@ def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
         policy.max_substeps = budget
         list(policy.stream(obs, start, Stalling(), horizon=2))
         assert Stalling.calls == 2 * budget
+
+
+class Stalling(ConstraintHandler):
+    """Grants a tenth of what is left per sub-step, counting its calls."""
+
+    calls = 0
+
+    def _shape(self, x, v):
+        return v
+
+    def euler_step(self, x, v, dt):
+        Stalling.calls += 1
+        h = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
+        return x + h[..., None] * v, h
+
+
+def test_a_wall_clock_deadline_starts_no_pass_that_would_end_after_it():
+    """A clock that ticks 1 per reading: each pass takes 1, so with the deadline 3.5 after the start the passes
+    end at 1 and 3 and the one that would end at 5 is not started (the rest of dt is held)."""
+    from casf.integrators import handler_euler
+
+    ticks = iter(range(100))
+    a = torch.zeros(2, 2, dtype=F64)
+    Stalling.calls = 0
+    out = handler_euler(lambda x, t: torch.ones_like(x), Stalling(), a, 0.0, 1.0, max_substeps=50, deadline=3.5,
+                        clock=lambda: float(next(ticks)))
+    assert Stalling.calls == 2 and torch.allclose(out, torch.full_like(a, 0.1 + 0.09))
+    Stalling.calls = 0
+    handler_euler(lambda x, t: torch.ones_like(x), Stalling(), a, 0.0, 1.0, max_substeps=50, deadline=-1.0)
+    assert Stalling.calls == 1  # a deadline already past: one pass, never none
+
+
+def test_the_policys_wall_clock_budget_bounds_its_passes():
+    """budget 0 streams exactly what max_substeps = 1 does; an hour's budget exactly what no budget does."""
+    policy = trained(tiny_config(steps=20))[1].policy
+    obs, start = torch.randn(2, 2, 2, generator=torch.Generator().manual_seed(0)), torch.zeros(2, 2)
+    policy.config.integrator, policy.config.steps_per_action = "euler", 1
+    policy.max_substeps = 1
+    one_pass = policy.predict(obs, start, Stalling(), horizon=3)
+    policy.max_substeps, policy.substep_budget = 4, 0.0
+    Stalling.calls = 0
+    assert torch.equal(policy.predict(obs, start, Stalling(), horizon=3), one_pass) and Stalling.calls == 3
+    policy.substep_budget = None
+    unbounded = policy.predict(obs, start, Stalling(), horizon=3)
+    policy.substep_budget = 3600.0
+    assert torch.equal(policy.predict(obs, start, Stalling(), horizon=3), unbounded)
+    assert not torch.equal(unbounded, one_pass)
 
 
 def test_a_held_sample_ends_the_euler_step_at_once_and_a_moving_one_does_not():

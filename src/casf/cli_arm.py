@@ -89,7 +89,9 @@ def cmd_bench_arm(args) -> None:
     unknown = [m for m in methods if m not in ROBOT_METHODS]
     if unknown:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
+    budget = _budget(args.budget_ms)
     policy = load_arm_policy(args.policy, args.robot, task)
+    policy.substep_budget = budget
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
                          log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress,
                          track=_track(args.track), max_seeds=args.max_seeds)
@@ -121,7 +123,9 @@ def cmd_run(args) -> None:
     robot, task = _robot(args.robot), _task(args.task)
     if bool(args.host) == bool(args.sim):
         raise ValueError("give exactly one of --host IP (a real arm) and --sim (MuJoCo behind the same interface)")
+    budget = _budget(args.budget_ms)
     policy = load_arm_policy(args.policy, args.robot, task).double()
+    policy.substep_budget = budget
     scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}
     if args.scene and not isinstance(scene, dict):
         raise ValueError(f"{args.scene}: a scene is {{\"obstacles\": [...], \"features\": [...]}}")
@@ -154,6 +158,17 @@ def _track(value: float | None) -> float | None:
     if value is not None and not 0.0 <= value <= 1.0:
         raise ValueError(f"--track must be in [0, 1], got {value}")
     return value
+
+
+def _budget(ms: float | None) -> float | None:
+    """--budget-ms in seconds (None: no wall-clock budget)."""
+    if ms is not None and not ms >= 0.0:
+        raise ValueError(f"--budget-ms must be >= 0, got {ms}")
+    return None if ms is None else ms / 1000.0
+
+
+BUDGET_HELP = ("wall-clock budget per streamed action for the barrier's Euler sub-steps, ms: no sub-step starts that would "
+               "end after it (at least one runs; the rest of the step is held, which is safe). Default: none")
 
 
 def _robot_and_task(parser, robot: str = "panda") -> None:
@@ -199,6 +214,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")
     arm.add_argument("--max-seeds", type=int, default=2000, help="seeds from 100,000 scanned for placements (default 2000)")
     arm.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's, casf.arm.handlers.TRACK)")
+    arm.add_argument("--budget-ms", type=float, help=BUDGET_HELP + " (timing-dependent: the rows vary between runs)")
     arm.add_argument("--json")
     arm.add_argument("--plots", help="folder for the end-effector paths, the swept-robot overlays (and GIFs with --video)")
     arm.add_argument("--trajectories", help="save every joint trajectory to this .npz")
@@ -216,6 +232,7 @@ def add_arm_commands(sub, bench, train) -> None:
     run.add_argument("--margin", type=float, default=0.01)
     run.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's)")
     run.add_argument("--steps", type=int, default=200, help="control periods (20 Hz)")
+    run.add_argument("--budget-ms", type=float, help=BUDGET_HELP)
     run.add_argument("--seed", type=int, default=100_000, help="the simulated task instance and start")
     run.set_defaults(func=cmd_run)
 

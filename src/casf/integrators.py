@@ -9,6 +9,7 @@ barrier's discrete-time guarantee).
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 
 import torch
@@ -60,7 +61,8 @@ def integrate(f: VelocityField, a0: Tensor, t0: float, t1: float, steps: int, me
 
 
 def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: Tensor | float, dt: float,
-                  max_substeps: int = MAX_SUBSTEPS) -> Tensor:
+                  max_substeps: int = MAX_SUBSTEPS, deadline: float | None = None,
+                  clock: Callable[[], float] = time.perf_counter) -> Tensor:
     """Advance every sample by dt of flow time with Euler sub-steps that ``handler.euler_step`` chooses per sample.
 
     a (B, D); t scalar or (B,); f(a, t) -> nominal velocities (B, D) for per-sample times t (B,).
@@ -71,14 +73,19 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     its state for the rest of the step (a stall is safe). A pass in which every sample either
     took h = 0 or has no time left ends the step at once: every later pass would see the same
     states and times and repeat it exactly (a blocked arm held by the barrier: on the UR5e saw,
-    about half the control steps that reach the budget).
+    about half the control steps that reach the budget). With a ``deadline`` (a ``clock()`` reading,
+    seconds) no pass starts that would end after it if it took as long as the pass before: a
+    wall-clock budget for a real-time loop, at least one pass, what is left of dt held as above.
     """
     remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
     t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
     done = 1e-9 * dt
     for _ in range(max_substeps):
+        began = None if deadline is None else clock()
         a, h = handler.euler_step(a, f(a, t), remaining)
         remaining, t = remaining - h, t + h
         if bool((remaining <= done).all()) or bool(((h == 0) | (remaining <= 0)).all()):
+            break
+        if deadline is not None and 2.0 * clock() - began > deadline:  # now + the last pass's duration
             break
     return a

@@ -180,7 +180,8 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
         per_episode = [episode_metrics(r, ref, obs, robot, dt) for r, ref, obs in zip(results[method], reference, obstacles)]
         row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds, avoidable),
                "margin": margin if method != "none" else 0.0,
-               "params": method_params(robot.name, task, method, track), "seconds": time.perf_counter() - began}
+               "params": method_params(robot.name, task, method, track), "seconds": time.perf_counter() - began,
+               "substep_budget_ms": None if policy.substep_budget is None else 1000.0 * policy.substep_budget}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
             f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "

@@ -14,6 +14,7 @@ the policy's physical (unnormalised) action units.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 
 import torch
@@ -61,6 +62,7 @@ class StreamingFlowPolicy(nn.Module):
         self._history: list[Tensor] = []
         self._plan: Iterator[Tensor] | None = None
         self.max_substeps = MAX_SUBSTEPS  # per Euler step of the barrier (a run-time budget: lower it for a real-time loop)
+        self.substep_budget: float | None = None  # seconds of wall clock per streamed action for the barrier's sub-steps
 
     # ---- training ----
     @torch.no_grad()
@@ -172,9 +174,10 @@ class StreamingFlowPolicy(nn.Module):
         shaper = NoShaping() if handler is None else handler
         a, t = start, 0.0
         for _ in range(horizon):
+            deadline = None if self.substep_budget is None else time.perf_counter() + self.substep_budget
             for _ in range(c.steps_per_action):
                 if c.integrator == "euler":  # the handler picks each sample's safe sub-steps
-                    a = handler_euler(nominal, shaper, a, t, dt, self.max_substeps)
+                    a = handler_euler(nominal, shaper, a, t, dt, self.max_substeps, deadline)
                 else:
                     a = step(field, a, t, dt)
                 t += dt
