@@ -154,18 +154,6 @@ def test_shaping_hook_is_called_on_every_integration_step():
         assert Counting.calls == 3 * 3 * evaluations
 
 
-def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
-    """A handler that grants a tenth of what is left per sub-step: max_substeps calls per integration step, no more."""
-    policy = trained(tiny_config(steps=20))[1].policy
-    obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)
-    policy.config.integrator, policy.config.steps_per_action = "euler", 1
-    for budget in (1, 3):
-        Stalling.calls = 0
-        policy.max_substeps = budget
-        list(policy.stream(obs, start, Stalling(), horizon=2))
-        assert Stalling.calls == 2 * budget
-
-
 class Stalling(ConstraintHandler):
     """Grants a tenth of what is left per sub-step, counting its calls."""
 
@@ -178,6 +166,18 @@ class Stalling(ConstraintHandler):
         Stalling.calls += 1
         h = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
         return x + h[..., None] * v, h
+
+
+def test_the_substep_budget_bounds_the_calls_of_a_stalling_handler():
+    """A handler that grants a tenth of what is left per sub-step: max_substeps calls per integration step, no more."""
+    policy = trained(tiny_config(steps=20))[1].policy
+    obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)
+    policy.config.integrator, policy.config.steps_per_action = "euler", 1
+    for budget in (1, 3):
+        Stalling.calls = 0
+        policy.max_substeps = budget
+        list(policy.stream(obs, start, Stalling(), horizon=2))
+        assert Stalling.calls == 2 * budget
 
 
 def test_a_wall_clock_deadline_starts_no_pass_that_would_end_after_it():
