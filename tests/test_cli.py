@@ -11,6 +11,7 @@ from casf.cli import main
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
+    (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
     (["bench", "arm", "--policy", "p", "--episodes", "60", "--max-seeds", "50"], "need 1 <= --episodes <= --max-seeds"),
     (["bench", "arm", "--policy", "p", "--budget-ms", "-1"], "--budget-ms must be >= 0"),

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
-from casf.data.lasa import load_lasa, start_offset_copies
+from casf.data.lasa import detour_copies, load_lasa, start_offset_copies
 
 
 @pytest.mark.parametrize("shape, fractions", [("Khamesh", (0.6, 0.5)), ("NShape", (0.25, 0.2)), ("Sshape", (0.35, 0.5)),
@@ -40,6 +40,24 @@ def test_start_offset_copies_move_the_start_and_keep_the_goal():
         start_offset_copies(paths, 1, 0.0, torch.Generator())
 
 
+def test_detour_copies_start_displaced_at_a_phase_and_come_back():
+    paths = load_lasa("Sshape").demos[:2]
+    copies = detour_copies(paths, 4, 0.2, 0.1, torch.Generator().manual_seed(0))
+    again = detour_copies(paths, 4, 0.2, 0.1, torch.Generator().manual_seed(0))
+    assert len(copies) == 8 and all(torch.equal(a, b) for a, b in zip(copies, again))
+    for i, c in enumerate(copies):
+        demo = paths[i // 4]
+        start = len(demo) - len(c)
+        assert 0 <= start < 0.8 * len(demo) and len(c) > 0.2 * len(demo)
+        offset = c - demo[start:]  # (T − i₀, 2)
+        assert offset[0].norm() > 1e-3  # displaced where the copy starts
+        k = torch.arange(len(c), dtype=c.dtype)[:, None]
+        torch.testing.assert_close(offset, torch.exp(-k / (0.1 * len(demo))) * offset[0])  # exponentially back
+    assert len({len(c) for c in copies}) > 1  # the phases differ
+    with pytest.raises(ValueError, match="decay > 0"):
+        detour_copies(paths, 1, 0.1, 0.0, torch.Generator())
+
+
 def test_start_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
     from casf.bench.lasa import lasa_config
 
@@ -49,6 +67,9 @@ def test_start_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
     assert plain != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
     assert policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path) != policy_cache_path(
         shape, LasaProtocol(start_copies=8, start_sigma=0.3), config, tmp_path)
+    assert plain == policy_cache_path(shape, LasaProtocol(detour_sigma=0.5, detour_decay=0.3), config, tmp_path)
+    detour = policy_cache_path(shape, LasaProtocol(detour_copies=8), config, tmp_path)
+    assert plain != detour != policy_cache_path(shape, LasaProtocol(detour_copies=8, detour_decay=0.2), config, tmp_path)
 
 
 def test_per_shape_tuning_never_picks_a_violating_setting():

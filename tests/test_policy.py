@@ -106,6 +106,25 @@ def test_displaced_observations_teach_the_policy_to_return_to_its_demonstration(
         tiny_config(displaced_obs=(0,))
 
 
+def test_detour_copies_teach_the_policy_to_return_to_its_demonstration():
+    """The same push as above, the history consistent with it: trained also on detour copies of the two lines
+    (each displaced N(0, 0.05²) at a random phase, the offset decaying with a tenth of the line's length), the
+    policy is back on y = 0 within one chunk; without them it stays halfway off."""
+    from casf.data.lasa import detour_copies
+
+    gaps = {}
+    for copies in (0, 8):
+        demos, _ = line_demos()
+        paths = demos + detour_copies(demos, copies, 0.05, 0.1, torch.Generator().manual_seed(0))
+        config = tiny_config(steps=600, gain=3.0, sigma0=0.4, pred_horizon=11, action_horizon=10)
+        policy = StreamingFlowPolicy(config)
+        policy.fit_normalizers(torch.cat(paths), torch.cat(paths))
+        train_policy(policy, make_windows(paths, paths, config.obs_horizon, config.pred_horizon), progress=False)
+        obs = torch.tensor([[[0.30, 0.05], [0.33, 0.05]]])  # pushed 0.05 off y = 0, and so observed
+        gaps[copies] = abs(float(policy.predict(obs, obs[:, -1])[0, -1, 1]))
+    assert gaps[8] < 0.1 * 0.05 and gaps[0] > 0.3 * 0.05, gaps  # measured 0.0010 vs 0.023
+
+
 def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
     policy = trained(tiny_config())[1].policy
     obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.0]]]), torch.tensor([[0.13, 0.0]])

@@ -171,7 +171,8 @@ def _lasa_setup(args):
         overrides["gain"] = args.gain
     if args.sigma0 is not None:
         overrides["sigma0"] = args.sigma0
-    chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma")
+    chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
+              "detour_decay")
     protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
     return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
@@ -313,6 +314,12 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="train also on N copies of each demonstration whose start is displaced by N(0, σ²), the "
                              "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")
     parser.add_argument("--start-sigma", type=float, default=0.1, help="σ of --start-copies (normalised units)")
+    parser.add_argument("--detour-copies", type=int, default=0,
+                        help="train also on N copies of each demonstration displaced by N(0, σ²) at a random phase, the "
+                             "offset decaying back to the demonstration (teaches the return after a detour)")
+    parser.add_argument("--detour-sigma", type=float, default=0.1, help="σ of --detour-copies (normalised units)")
+    parser.add_argument("--detour-decay", type=float, default=0.1,
+                        help="the detour copies' time constant, as a fraction of the demonstration's length")
     parser.add_argument("--displaced", action="store_true",
                         help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
     parser.add_argument("--seed", type=int, default=0)

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from casf.data import make_windows
-from casf.data.lasa import LasaShape, load_lasa, position_velocity, start_offset_copies
+from casf.data.lasa import LasaShape, detour_copies, load_lasa, position_velocity, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -80,6 +80,9 @@ class LasaProtocol:
     tuning: str = "train"  # "train": METHOD_PARAMS; "per-shape": the best zero-violation setting on the test rollouts
     start_copies: int = 0  # per training demonstration, copies with a start offset N(0, start_sigma²) fading to 0 at the goal
     start_sigma: float = 0.1
+    detour_copies: int = 0  # per training demonstration, copies displaced N(0, detour_sigma²) at a random phase, coming back
+    detour_sigma: float = 0.1
+    detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
@@ -90,6 +93,9 @@ class LasaProtocol:
             raise ValueError(f"starts must be >= 1, got {self.starts}")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
             raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
+        if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
+            raise ValueError(f"need detour_copies >= 0, detour_sigma > 0 and detour_decay > 0, got {self.detour_copies}, "
+                             f"{self.detour_sigma} and {self.detour_decay}")
 
 
 # One rule for all shapes, chosen by `casf bench lasa-sweep` on the training demonstrations (0–5) of the
@@ -138,6 +144,8 @@ def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfi
     data = {"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos, "observation": protocol.observation}
     if protocol.start_copies:  # (keys without it are the policies cached before it existed)
         data.update(start_copies=protocol.start_copies, start_sigma=protocol.start_sigma)
+    if protocol.detour_copies:
+        data.update(detour_copies=protocol.detour_copies, detour_sigma=protocol.detour_sigma, detour_decay=protocol.detour_decay)
     key = json.dumps({**data, "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
@@ -149,9 +157,13 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
     if path.is_file():
         return load_policy(path)
     torch.manual_seed(config.seed)
-    paths = [shape.demos[i] for i in protocol.train_demos]
+    demos = [shape.demos[i] for i in protocol.train_demos]
+    paths = list(demos)
     if protocol.start_copies:
-        paths += start_offset_copies(paths, protocol.start_copies, protocol.start_sigma, torch.Generator().manual_seed(config.seed))
+        paths += start_offset_copies(demos, protocol.start_copies, protocol.start_sigma, torch.Generator().manual_seed(config.seed))
+    if protocol.detour_copies:
+        paths += detour_copies(demos, protocol.detour_copies, protocol.detour_sigma, protocol.detour_decay,
+                               torch.Generator().manual_seed(config.seed))
     obs, actions = [observe_path(p, shape.dt, protocol.observation) for p in paths], [p.float() for p in paths]
     policy = StreamingFlowPolicy(config)
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))

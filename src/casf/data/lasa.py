@@ -78,3 +78,26 @@ def start_offset_copies(paths: list[Tensor], copies: int, sigma: float, generato
         fade = 1.0 - torch.linspace(0.0, 1.0, len(p), dtype=p.dtype)[:, None]  # (T, 1)
         out += [p + fade * sigma * torch.randn(1, 2, generator=generator, dtype=p.dtype) for _ in range(copies)]
     return out
+
+
+def detour_copies(paths: list[Tensor], copies: int, sigma: float, decay: float, generator: torch.Generator) -> list[Tensor]:
+    """``copies`` variants of every path (T, 2) that start at a random phase displaced and come back:
+
+        p′_i = p_{i₀ + i} + e^{−i / (decay · T)} δ,    i₀ ~ U{0, …, ⌊0.8 T⌋ − 1},  δ ~ N(0, σ² I) per copy,
+
+    a consistent history of positions (and so of velocities) of returning to the demonstrated path
+    after being pushed off it — what a shaped policy needs after its detour round an obstacle (the
+    start-offset copies of :func:`start_offset_copies` teach the opposite: that an offset persists).
+    Returned in order, path by path; ``generator`` makes them reproducible.
+    """
+    if copies < 0 or not sigma > 0.0 or not decay > 0.0:
+        raise ValueError(f"need copies >= 0, sigma > 0 and decay > 0, got {copies}, {sigma} and {decay}")
+    out = []
+    for p in paths:
+        T = len(p)
+        for _ in range(copies):
+            start = int(torch.randint(0, int(0.8 * T), (1,), generator=generator))
+            offset = sigma * torch.randn(1, 2, generator=generator, dtype=p.dtype)
+            fade = torch.exp(-torch.arange(T - start, dtype=p.dtype)[:, None] / (decay * T))  # (T − i₀, 1)
+            out.append(p[start:] + fade * offset)
+    return out
