@@ -317,7 +317,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--detour-copies", type=int, default=0,
                         help="train also on N copies of each demonstration displaced by N(0, σ²) at a random phase, the "
                              "offset decaying back to the demonstration (teaches the return after a detour)")
-    parser.add_argument("--detour-sigma", type=float, default=0.1, help="σ of --detour-copies (normalised units)")
+    parser.add_argument("--detour-sigma", type=float, default=0.05, help="σ of --detour-copies (normalised units)")
     parser.add_argument("--detour-decay", type=float, default=0.1,
                         help="the detour copies' time constant, as a fraction of the demonstration's length")
     parser.add_argument("--displaced", action="store_true",
