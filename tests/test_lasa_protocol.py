@@ -58,18 +58,20 @@ def test_detour_copies_start_displaced_at_a_phase_and_come_back():
         detour_copies(paths, 1, 0.1, 0.0, torch.Generator())
 
 
-def test_start_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
+def test_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
+    """Without copies the key is the one policies had before copies existed; an unused σ changes nothing."""
     from casf.bench.lasa import lasa_config
 
     shape, config = load_lasa("Line"), lasa_config()
-    plain = policy_cache_path(shape, LasaProtocol(), config, tmp_path)
-    assert plain == policy_cache_path(shape, LasaProtocol(start_sigma=0.5), config, tmp_path)  # unused σ: the same policy
-    assert plain != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
-    assert policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path) != policy_cache_path(
-        shape, LasaProtocol(start_copies=8, start_sigma=0.3), config, tmp_path)
-    assert plain == policy_cache_path(shape, LasaProtocol(detour_sigma=0.5, detour_decay=0.3), config, tmp_path)
-    detour = policy_cache_path(shape, LasaProtocol(detour_copies=8), config, tmp_path)
-    assert plain != detour != policy_cache_path(shape, LasaProtocol(detour_copies=8, detour_decay=0.2), config, tmp_path)
+    plain = policy_cache_path(shape, LasaProtocol(detour_copies=0), config, tmp_path)
+    assert plain.parent.name == "Line-f8c5ab4e10a5"  # the key of the policies cached before any copies
+    assert plain == policy_cache_path(shape, LasaProtocol(detour_copies=0, start_sigma=0.5, detour_sigma=0.5, detour_decay=0.3),
+                                      config, tmp_path)
+    starts = policy_cache_path(shape, LasaProtocol(detour_copies=0, start_copies=8), config, tmp_path)
+    assert plain != starts != policy_cache_path(shape, LasaProtocol(detour_copies=0, start_copies=8, start_sigma=0.3), config, tmp_path)
+    detour = policy_cache_path(shape, LasaProtocol(), config, tmp_path)  # the default: 8 detour copies
+    assert plain != detour != policy_cache_path(shape, LasaProtocol(detour_decay=0.2), config, tmp_path)
+    assert detour != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
 
 
 def test_per_shape_tuning_never_picks_a_violating_setting():

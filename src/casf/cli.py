@@ -314,9 +314,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="train also on N copies of each demonstration whose start is displaced by N(0, σ²), the "
                              "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")
     parser.add_argument("--start-sigma", type=float, default=0.1, help="σ of --start-copies (normalised units)")
-    parser.add_argument("--detour-copies", type=int, default=0,
+    parser.add_argument("--detour-copies", type=int, default=8,
                         help="train also on N copies of each demonstration displaced by N(0, σ²) at a random phase, the "
-                             "offset decaying back to the demonstration (teaches the return after a detour)")
+                             "offset decaying back to the demonstration (teaches the return after a detour; 0: none)")
     parser.add_argument("--detour-sigma", type=float, default=0.05, help="σ of --detour-copies (normalised units)")
     parser.add_argument("--detour-decay", type=float, default=0.1,
                         help="the detour copies' time constant, as a fraction of the demonstration's length")

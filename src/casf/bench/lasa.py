@@ -80,7 +80,7 @@ class LasaProtocol:
     tuning: str = "train"  # "train": METHOD_PARAMS; "per-shape": the best zero-violation setting on the test rollouts
     start_copies: int = 0  # per training demonstration, copies with a start offset N(0, start_sigma²) fading to 0 at the goal
     start_sigma: float = 0.1
-    detour_copies: int = 0  # per training demonstration, copies displaced N(0, detour_sigma²) at a random phase, coming back
+    detour_copies: int = 8  # per training demonstration, copies displaced N(0, detour_sigma²) at a random phase, coming back
     detour_sigma: float = 0.05  # chosen on the validation fold (train on demos 0–4, hold out 5)
     detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
 
