@@ -2,12 +2,13 @@
 
 Protocol (REFERENCE §4): positions min–max normalised per shape to [−1, 1], every
 10th sample kept (101 per demonstration, Δt = 10 × the LASA time step); train on
-demonstrations 0–5, test from the start of demonstration 6 and from ``starts − 1``
-seeded perturbations of it (σ = 0.05); one circular obstacle of radius 0.3 — centred
-on demonstration 6 at half its arc length (``placement="demo"``, ours) or at the
-public prototype's fixed fractions of the workspace (``placement="prototype"``, the
-paper's) — or a scenario file; closed-loop rollouts for 1.2 × the demonstration's
-length, stopped at the goal. The robot is a point that reaches each commanded position.
+demonstrations 0–5 and on ``detour_copies`` copies of each that are pushed off it at a
+random phase and come back (:func:`casf.data.lasa.detour_copies`), test from the start of
+demonstration 6 and from ``starts − 1`` seeded perturbations of it (σ = 0.05); one
+circular obstacle of radius 0.3 — centred on demonstration 6 at half its arc length
+(``placement="demo"``, ours) or at the public prototype's fixed fractions of the
+workspace (``placement="prototype"``, the paper's) — or a scenario file; closed-loop
+rollouts for 1.2 × the demonstration's length, stopped at the goal. The robot is a point that reaches each commanded position.
 
 Method parameters: one rule for all shapes, chosen on the training demonstrations
 (``tuning="train"``, :data:`METHOD_PARAMS`), or per shape by the best masked F.D. of the
