@@ -237,7 +237,7 @@ class CASF(ConstraintHandler):
         checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
         s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION, self._slide_weight_t(xt))
         if rows.checked is not None and bool((s > 0).any()):
-            failed = self._check_end_t(x_next + s * along, rows, h + s, approach_rounding(vt))[1]
+            failed = self._check_end_t(x_next + s * along, rows, h + s, approach_rounding(vt), _check_allowance(rows))[1]
             s = torch.where(failed, torch.zeros_like(s), s)
         return s, along
 
@@ -245,12 +245,12 @@ class CASF(ConstraintHandler):
         """The metric W (B, D, D) in which the slide is the closest tangent velocity (None: the identity)."""
         return None
 
-    def _check_end_t(self, x_next: Tensor, rows: ConstraintRows, h: Tensor, tau: Tensor) -> tuple[Tensor, Tensor]:
+    def _check_end_t(self, x_next: Tensor, rows: ConstraintRows, h: Tensor, tau: Tensor,
+                     allowance: Tensor) -> tuple[Tensor, Tensor]:
         """The checked distances' losses (C, B) over a step of length h (B) that ends at x_next (D, B), and per sample (B)
-        whether one ends below d − θ d⁺: lost more than the fraction θ of its clearance, or (inside, below
+        whether one ends below d − θ d⁺ (``allowance`` = θ d⁺ (C, B)): lost more than the fraction θ of its clearance, or (inside, below
         −``CHECK_DEPTH``) gone deeper than the rounding of the check and of the approach speeds (τ (B)) allow."""
         loss = rows.checked - (self.constraints.checked_t(x_next) - self.margin)  # (C, B)
-        allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)
         deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
 
@@ -264,12 +264,12 @@ class CASF(ConstraintHandler):
         that bound where the rows have one (a step at it is accepted unchecked); without one, after
         ``MAX_SHRINKS`` failures the sample gets h = 0.
         """
-        allowance = STEP_FRACTION * rows.checked.clamp_min(0.0)  # (C, B)
+        allowance = _check_allowance(rows)  # (C, B)
         tau = approach_rounding(vt)  # (B,): as in the tangent bound, a step may sink by h τ
         proven = None  # computed at the first failed check (most steps pass at once)
         last = None  # the previous failed (h, losses)
         for _ in range(MAX_SHRINKS + 1):
-            loss, failed = self._check_end_t(xt + h * ut, rows, h, tau)
+            loss, failed = self._check_end_t(xt + h * ut, rows, h, tau, allowance)
             if proven is None and bool(failed.any()):
                 proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
             bad = failed if proven is None else failed & (h > proven)
@@ -342,6 +342,11 @@ class CASF(ConstraintHandler):
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
+
+
+def _check_allowance(rows: ConstraintRows) -> Tensor:
+    """θ d⁺ (C, B): how much of its clearance a checked distance may lose over a step."""
+    return STEP_FRACTION * rows.checked.clamp_min(0.0)
 
 
 def _cut_step(h: Tensor, loss: Tensor, allowance: Tensor, last: tuple[Tensor, Tensor] | None) -> Tensor:

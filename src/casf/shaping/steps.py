@@ -135,10 +135,10 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     if rows.far is not None:
         d_far, lever = rows.far
         room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
-    best_s, best_along, best_progress = torch.zeros_like(h), ut, torch.zeros_like(h)
+    best = None  # (s, u′, s ‖u′‖²_W) of the slide kept so far
     along, basis = ut, []
     on_plane = torch.zeros_like(approach, dtype=torch.bool)  # (R, B): the rows u′ has no approach to
-    for m in range(1, SLIDE_ROWS + 1):
+    for _ in range(SLIDE_ROWS):
         normal = rows.n.gather(0, row[:, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
         along = project_out(normal, along, basis, weight)
         on_plane = on_plane.scatter(0, row, on_plane.gather(0, row) | basis[-1][2].isfinite()[None])
@@ -148,10 +148,13 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
         if rows.far is not None:
             s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
         metric_along = along if weight is None else (weight @ along.T.unsqueeze(-1)).squeeze(-1).T  # W u′
-        progress = s * (along * metric_along).sum(0)  # ⟨s u′, u⟩_W = s ‖u′‖²_W
-        better = progress > best_progress if m > 1 else torch.ones_like(h, dtype=torch.bool)  # k*'s own slide first
-        best_progress = torch.where(better, progress, best_progress)
-        best_s, best_along = torch.where(better, s, best_s), torch.where(better, along, best_along)
+        candidate = (s, along, s * (along * metric_along).sum(0))  # progress ⟨s u′, u⟩_W = s ‖u′‖²_W
+        if best is None:  # k*'s own slide first
+            best = candidate
+        else:
+            better = candidate[2] > best[2]
+            best = tuple(torch.where(better, new, old) for new, old in zip(candidate, best))
         row = bounds.argmin(0)[None]
+    best_s, best_along, _ = best
     moving = (h < dt) & (approach > 0).any(0)
     return torch.where(moving, best_s, torch.zeros_like(best_s)), best_along
