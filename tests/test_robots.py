@@ -50,6 +50,12 @@ def test_kinematics_match_mujoco_autograd_and_each_other(robot):
     auto = torch.autograd.functional.jacobian(lambda z: robot.body_points(z[None])[0], q[0])
     assert torch.allclose(auto, jac[0], atol=1e-10)
     assert np.allclose(robot.ee_point(q[:1])[0].numpy(), data.xpos[robot.ee_index], atol=1e-10)
+    ee, ee_jac = robot.ee_point_and_jacobian(q)  # the torch kernel against MuJoCo's mj_jacBody (small batches)
+    ee_small, ee_jac_small = robot.ee_point_and_jacobian(q[:2].reshape(2, 1, -1))
+    assert ee_small.shape == (2, 1, 3) and ee_jac_small.shape == (2, 1, 3, robot.dof)
+    assert torch.allclose(ee[:2], ee_small[:, 0], atol=1e-10) and torch.allclose(ee_jac[:2], ee_jac_small[:, 0], atol=1e-10)
+    auto = torch.autograd.functional.jacobian(lambda z: robot.ee_point(z), q[0])
+    assert torch.allclose(auto, ee_jac[0], atol=1e-10)
     assert robot.body_points(q.float()).dtype == torch.float32
     assert robot.body_points(q.reshape(2, 3, -1)).shape == (2, 3, robot.num_points, 3)
 
@@ -62,6 +68,9 @@ def test_mujoco_frames_are_reused_only_for_the_same_configuration(panda):
     for frames, config in ((panda.frames(other), other), (panda.frames(q.float()), q.float())):
         for got, want in zip(frames, panda.kinematics(config)):
             assert got.dtype == config.dtype and torch.allclose(got.double(), want.double(), atol=1e-6)
+    ee = panda.ee_point_and_jacobian(q)
+    assert panda.ee_point_and_jacobian(q.clone())[1].data_ptr() == ee[1].data_ptr()  # the end-effector's answer is kept alike
+    assert not torch.allclose(panda.ee_point_and_jacobian(other)[1], ee[1])  # another configuration: computed again
     q2 = q.clone()
     panda.frames(q2)
     q2 += 0.1  # the caller changes its tensor in place: the kept key is a copy

@@ -80,6 +80,7 @@ class Robot(nn.Module):
         self._joints = np.argsort(self._mj_model.jnt_qposadr)  # joint ids in the order of q
         self._mj_data = None
         self._last_frames = LastAnswer()  # of the last mujoco_frames call
+        self._last_ee = LastAnswer()  # of the last mujoco_ee call
 
     @classmethod
     def load(cls, name_or_path: str | Path, **kwargs) -> Robot:
@@ -127,10 +128,51 @@ class Robot(nn.Module):
         return self.ee_point_and_jacobian(q)[1]
 
     def ee_point_and_jacobian(self, q: Tensor) -> tuple[Tensor, Tensor]:
-        frames, batch = self._frames(q)
-        ee = torch.tensor([self.ee_index], device=q.device)
-        x, jac = points_and_jacobians(*frames, q.new_zeros(1, 3), ee, self.ee_moves.to(q)[None], self._hinge(q))
-        return x[:, 0].reshape(*batch, 3), jac[:, 0].reshape(*batch, 3, self.dof)
+        """The end-effector body's origin (..., 3) and its Jacobian (..., 3, Q): MuJoCo's ``mj_jacBody`` for a small
+        batch on the CPU (as :meth:`frames`), else the torch kernel on the frames."""
+        check_points(q, self.dof, "q")
+        flat, batch = q.reshape(-1, self.dof), q.shape[:-1]
+        if self._small_cpu(flat):
+            x, jac = self.mujoco_ee(flat)
+        else:
+            ee = torch.tensor([self.ee_index], device=q.device)
+            x, jac = points_and_jacobians(*self.kinematics(flat), q.new_zeros(1, 3), ee, self.ee_moves.to(q)[None], self._hinge(q))
+            x, jac = x[:, 0], jac[:, 0]
+        return x.reshape(*batch, 3), jac.reshape(*batch, 3, self.dof)
+
+    @torch.compiler.disable  # C code: torch.compile runs it as it is
+    def mujoco_ee(self, q: Tensor) -> tuple[Tensor, Tensor]:
+        """The end-effector's origin (B, 3) and Jacobian (B, 3, Q) for q (B, Q) from ``mj_kinematics``, ``mj_comPos``
+        and ``mj_jacBody``, one configuration at a time (the last answer kept, as by :meth:`mujoco_frames`; at batch 1
+        a tenth of the torch kernel's time: the whole-body shaper asks for it at every Euler step)."""
+        import mujoco
+
+        kept = self._last_ee.get(q)
+        if kept is not None:
+            return kept
+        model, data = self._mj_model, self._mujoco_data()
+        x, jac = np.empty((q.shape[0], 3)), np.empty((q.shape[0], 3, self.dof))
+        full = np.empty((3, model.nv))
+        for b, row in enumerate(q.detach().double().numpy()):
+            data.qpos[model.jnt_qposadr[self._joints]] = row
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_comPos(model, data)
+            mujoco.mj_jacBody(model, data, full, None, self.ee_index)
+            x[b], jac[b] = data.xpos[self.ee_index], full[:, model.jnt_dofadr[self._joints]]
+        return self._last_ee.put(q, (torch.from_numpy(x).to(q), torch.from_numpy(jac).to(q)))
+
+    def _mujoco_data(self):
+        """The MjData the small-batch kinematics write into (made at first use)."""
+        import mujoco
+
+        if self._mj_data is None:
+            self._mj_data = mujoco.MjData(self._mj_model)
+        return self._mj_data
+
+    @staticmethod
+    def _small_cpu(q: Tensor) -> bool:
+        """Whether q (B, Q) takes MuJoCo's C kinematics: at most ``SMALL_BATCH`` configurations, CPU, no autograd."""
+        return q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad
 
     def _hinge(self, like: Tensor) -> Tensor | None:
         return None if self.all_hinge else self.hinge.to(like)
@@ -146,15 +188,11 @@ class Robot(nn.Module):
 
         The last answer is kept and returned again for the same q (:class:`casf.robots.memo.LastAnswer`).
         """
-        import mujoco
-
         kept = self._last_frames.get(q)
         if kept is not None:
             return kept
-        if self._mj_data is None:
-            self._mj_data = mujoco.MjData(self._mj_model)
         q_np = q.detach().double().numpy()
-        parts = [mujoco_frames(self._mj_model, self._mj_data, row, self._joints) for row in q_np]
+        parts = [mujoco_frames(self._mj_model, self._mujoco_data(), row, self._joints) for row in q_np]
         frames = tuple(torch.from_numpy(parts[0][i][None] if len(parts) == 1 else np.stack([p[i] for p in parts])).to(q)
                        for i in range(4))
         return self._last_frames.put(q, frames)
@@ -164,7 +202,7 @@ class Robot(nn.Module):
 
         MuJoCo's ``mj_kinematics`` for at most ``SMALL_BATCH`` configurations on the CPU, else the torch kernel.
         """
-        if q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad:
+        if self._small_cpu(q):
             return self.mujoco_frames(q)
         return self.kinematics(q)
 
