@@ -1,7 +1,14 @@
 """The command line: a user's mistake is one line `casf: error: ...` and exit status 2, never a traceback."""
 
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
+import casf
 from casf.cli import main
 
 
@@ -42,3 +49,24 @@ def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):
 def test_demo_runs_end_to_end(tmp_path):
     main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--cache", str(tmp_path / "cache"), "--no-progress"])
     assert {"shaping.png", "lasa_Sshape.png", "lasa_sshape.json", "lasa_sshape_trajectories.npz"} <= {p.name for p in (tmp_path / "demo").iterdir()}
+
+
+def test_report_source_digest_names_the_code_outside_a_checkout(tmp_path):
+    """A copy of src (no git) still says which code wrote a JSON: the same digest as the checkout, another after an edit."""
+    import shutil
+
+    from casf.bench.report import source
+
+    copy = tmp_path / "src"
+    shutil.copytree(Path(casf.__file__).resolve().parent, copy / "casf", ignore=shutil.ignore_patterns("__pycache__"))
+    probe = [sys.executable, "-c", "import json; from casf.bench.report import source; print(json.dumps(source()))"]
+
+    def digest_of_copy() -> dict:
+        done = subprocess.run(probe, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(copy)}, check=True)
+        return json.loads(done.stdout)
+
+    copied = digest_of_copy()
+    assert copied["commit"] is None and copied["sha256"] == source()["sha256"]
+    with open(copy / "casf" / "handler.py", "a") as f:
+        f.write("\n# an edit\n")
+    assert digest_of_copy()["sha256"] != copied["sha256"]

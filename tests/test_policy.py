@@ -379,8 +379,10 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     assert {r["method"] for r in report["rows"]} == {"none", "projection", "cbf", "casf", "casf-barrier", "casf-directional"}
     assert report["seed"] == 0 and "torch" in report["environment"] and report["command"].startswith("casf bench lasa")
     root = Path(casf.__file__).resolve().parents[2]
+    source = report["environment"]["source"]
+    assert re.fullmatch("[0-9a-f]{64}", source["sha256"])  # the code's own digest, checkout or not
     if (root / ".git").exists():  # a checkout: the JSON names the commit it ran from
-        assert re.fullmatch("[0-9a-f]{40}", report["environment"]["source"]["commit"])
+        assert re.fullmatch("[0-9a-f]{40}", source["commit"])
     barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
     assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
     assert "masked F.D. vs unshaped SFP" in done.stdout

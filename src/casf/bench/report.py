@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import platform
@@ -20,11 +21,18 @@ def _version(package: str) -> str | None:
         return None
 
 
-def source() -> dict | None:
-    """The git commit casf runs from and whether its sources differ from it (None outside a git checkout)."""
-    root = Path(__file__).resolve().parents[3]  # <root>/src/casf/bench/report.py
-    if not (root / "src" / "casf").is_dir():  # installed, not a checkout
-        return None
+def source() -> dict:
+    """What code wrote the report: the sha256 of casf's own ``.py`` files (names and contents, in path order: the same
+    code gives the same digest wherever it runs — a checkout, a copy of ``src``, an installed wheel), and in a git
+    checkout the commit and whether ``src`` differs from it (None elsewhere)."""
+    package = Path(__file__).resolve().parents[1]  # <...>/casf
+    digest = hashlib.sha256()
+    for file in sorted(package.rglob("*.py")):
+        digest.update(file.relative_to(package).as_posix().encode() + b"\0" + file.read_bytes() + b"\0")
+    info = {"sha256": digest.hexdigest(), "commit": None, "modified": None}
+    root = package.parents[1]  # <root>/src/casf
+    if not (root / "src" / "casf").is_dir() or not (root / ".git").exists():
+        return info
 
     def git(*args: str) -> str | None:
         try:
@@ -34,13 +42,13 @@ def source() -> dict | None:
         return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "HEAD")
-    if commit is None:
-        return None
-    return {"commit": commit, "modified": bool(git("status", "--porcelain", "--", "src"))}
+    if commit is not None:
+        info.update(commit=commit, modified=bool(git("status", "--porcelain", "--", "src")))
+    return info
 
 
 def environment(device: str = "cpu") -> dict:
-    """Machine, Python, torch (with thread count), the versions of the packages casf leans on and casf's commit."""
+    """Machine, Python, torch (with thread count), the versions of the packages casf leans on and casf's source (:func:`source`)."""
     info = {
         "machine": platform.machine(),
         "processor": platform.processor() or platform.uname().processor,
