@@ -181,7 +181,7 @@ class Stalling(ConstraintHandler):
     def _shape(self, x, v):
         return v
 
-    def euler_step(self, x, v, dt):
+    def euler_step(self, x, v, dt, deadline=None):
         Stalling.calls += 1
         h = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
         return x + h[..., None] * v, h

@@ -211,6 +211,41 @@ def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     assert (results["slide"] > 0).all(), results["slide"].min()  # and the slide along the blocked link's constraint
 
 
+def test_past_its_deadline_the_arm_barrier_starts_no_slide_and_mujoco_sees_no_contact(panda):
+    """A deadline already past: no slide starts (nor its end check, nor a second check of the line search), one check
+    per Euler step, and still no contact by MuJoCo; a deadline never reached changes nothing."""
+    specs, link = elbow_scene(panda)
+    scene = MujocoScene(panda, specs)
+    target = torch.tensor(specs[0]["center"], dtype=F64)
+    q0 = elbow_starts(panda, scene, 40, seed=3)
+    shaper = make_handler("casf-barrier", scene_fields(specs), robot=panda, escape=6.0, slide=True)
+    checks = []
+    check_end = shaper._check_end_t
+    shaper._check_end_t = lambda *args: (checks.append(1), check_end(*args))[1]
+
+    class WithDeadline:
+        def __init__(self, deadline):
+            self.deadline, self.per_step = deadline, []
+
+        def euler_step(self, q, v, dt):
+            checks.clear()
+            out = shaper.euler_step(q, v, dt) if self.deadline is None else shaper.euler_step(q, v, dt, deadline=self.deadline)
+            self.per_step.append(len(checks))
+            return out
+
+    runs = {}
+    for name, deadline in (("none", None), ("never", math.inf), ("past", -math.inf)):
+        stepper = WithDeadline(deadline)
+        path = [q for q, _ in push_elbow(panda, stepper, q0.clone(), link, target, 60)]
+        runs[name] = (torch.stack(path), stepper.per_step)
+    assert torch.equal(runs["never"][0], runs["none"][0])
+    assert max(runs["none"][1]) > 1  # the slide's end check ran somewhere ...
+    assert max(runs["past"][1]) == 1  # ... and past the deadline never
+    lowest = scene.clearance(runs["past"][0].reshape(-1, panda.dof).numpy())
+    assert (lowest > 0).all(), lowest.min()
+    assert not torch.equal(runs["past"][0], runs["none"][0])
+
+
 def stalled_elbow(panda):
     """The Panda walked by the plain directional barrier, elbow first, up to the elbow scene's obstacle:
     (fields, q (1, Q), the last unit push (1, Q), approach(u) = the blocked point's rate of approach under q̇ = u)."""

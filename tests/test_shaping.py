@@ -348,6 +348,28 @@ def _line_search(loss, allowance: float) -> tuple[float, int]:
         h, last = _cut_step(h, lost, allow, last), (h, lost)
 
 
+def test_past_its_deadline_the_end_of_step_search_stops_and_holds_what_it_cannot_prove():
+    """The step above with a deadline already past: one check, and h = 0 (a plain non-convex field has no proven
+    bound: the sample holds, which is safe); a deadline never reached gives exactly the step without one."""
+    from casf import Negation
+
+    ball = Negation(Sphere([0.0, 0.0], 1.0))
+    shaper = CASF(ball, schedule="barrier", alpha=1e-300, kappa=1e-6)
+    x = torch.tensor([[0.0, 0.999], [0.0, 0.0]], dtype=F64)  # the second sample's whole step passes its check
+    v = torch.tensor([[1.0, 0.0], [0.1, 0.0]], dtype=F64)
+    checks = []
+    check_end = shaper._check_end_t
+    shaper._check_end_t = lambda *args: (checks.append(1), check_end(*args))[1]
+    free = shaper.euler_step(x, v, 1.0)
+    searched = len(checks)
+    never = shaper.euler_step(x, v, 1.0, deadline=math.inf)
+    assert torch.equal(never[0], free[0]) and torch.equal(never[1], free[1])
+    checks.clear()
+    x_next, h = shaper.euler_step(x, v, 1.0, deadline=-math.inf)
+    assert searched > 3 and len(checks) == 1
+    assert h[0] == 0 and torch.equal(x_next[0], x[0]) and h[1] == 1.0 and torch.equal(x_next[1], free[0][1])
+
+
 @settings(max_examples=200, deadline=None)
 @given(st.floats(-1.0, 10.0), st.floats(0.0, 100.0), st.floats(1e-4, 1.0))
 def test_the_line_search_finds_most_of_the_largest_passing_step_in_three_checks(a, c, allowance):

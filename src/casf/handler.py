@@ -47,11 +47,15 @@ class ConstraintHandler(nn.Module):
         check_finite(v, "v")
         return self._shape(x, v)
 
-    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float) -> tuple[Tensor, Tensor]:
+    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float, deadline: float | None = None) -> tuple[Tensor, Tensor]:
         """One Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt; x, v (..., D), dt scalar or (...).
 
         This default takes the whole step, h = dt: the handler promises nothing in discrete
         time. Handlers with a discrete-time guarantee (the barrier CASF) shorten h per sample.
+        ``deadline`` (a ``time.perf_counter()`` reading, or None): a handler that searches for its
+        step stops searching there and takes the step it can prove safe unchecked (the barrier's
+        line search); :func:`casf.integrators.handler_euler` passes it when it has a wall-clock
+        budget, so a subclass that overrides this method takes the argument too.
         """
         h = self._step_lengths(x, v, dt)
         return x + h.unsqueeze(-1) * self(x, v), h

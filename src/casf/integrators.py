@@ -75,14 +75,16 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     states and times and repeat it exactly (a blocked arm held by the barrier: on the UR5e saw,
     about half the control steps that reach the budget). With a ``deadline`` (a ``clock()`` reading,
     seconds) no pass starts that would end after it if it took as long as the pass before: a
-    wall-clock budget for a real-time loop, at least one pass, what is left of dt held as above.
+    wall-clock budget for a real-time loop, at least one pass, what is left of dt held as above;
+    the handler gets the deadline too (its own search for a step stops there).
     """
     remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
     t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
     done = 1e-9 * dt
     for _ in range(max_substeps):
         began = None if deadline is None else clock()
-        a, h = handler.euler_step(a, f(a, t), remaining)
+        v = f(a, t)
+        a, h = handler.euler_step(a, v, remaining) if deadline is None else handler.euler_step(a, v, remaining, deadline=deadline)
         remaining, t = remaining - h, t + h
         if bool((remaining <= done).all()) or bool(((h == 0) | (remaining <= 0)).all()):
             break

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -203,7 +204,7 @@ class CASF(ConstraintHandler):
         ut, rows = self._shaped_t(_batch_last(x), vt)
         return step_bound(rows, ut, vt, 1.0).reshape(x.shape[:-1])
 
-    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float) -> tuple[Tensor, Tensor]:
+    def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float, deadline: float | None = None) -> tuple[Tensor, Tensor]:
         """One safe Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt, shapes (..., D), (...).
 
         Barrier schedule: h = min(dt, θ Δt*) with θ = ``STEP_FRACTION`` and Δt* the first-order
@@ -216,6 +217,11 @@ class CASF(ConstraintHandler):
         check costs one evaluation of the checked distances. With ``slide``, a step cut short goes on
         along the binding constraint for s more (h reported as h + s; checked rows checked again at
         the end, s = 0 where they fail). Paper schedule: the plain step h = dt.
+
+        With a ``deadline`` (a ``time.perf_counter()`` reading) no end-of-step check starts after it:
+        a sample whose step still fails takes the proven bound unchecked (0 where the rows have none:
+        it holds), and no slide starts — the guarantee unchanged, the time of a step with a long line
+        search bounded (a real-time loop's budget, :attr:`casf.StreamingFlowPolicy.substep_budget`).
         """
         dt = self._step_lengths(x, v, dt).reshape(-1)
         xt, vt = _batch_last(x), _batch_last(v)
@@ -224,9 +230,9 @@ class CASF(ConstraintHandler):
         if self.schedule == "barrier":
             h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
             if rows.checked is not None:
-                h = self._check_step_t(xt, ut, vt, rows, h)
+                h = self._check_step_t(xt, ut, vt, rows, h, deadline)
         x_next = xt + h * ut
-        if self.slide and bool((h < dt).any()):  # slide implies the barrier schedule
+        if self.slide and bool((h < dt).any()) and not _past(deadline):  # slide implies the barrier schedule
             s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt)
             x_next, h = x_next + s * along, h + s
         return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
@@ -254,7 +260,8 @@ class CASF(ConstraintHandler):
         deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
 
-    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor) -> Tensor:
+    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
+                      deadline: float | None = None) -> Tensor:
         """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
 
         A failed step is cut and checked again: halved for non-convex fields (whose losses may be
@@ -262,7 +269,8 @@ class CASF(ConstraintHandler):
         points by :func:`_cut_step`, a line search on the measured losses whose model a s + c s² is
         the structure of their proven bound (first order plus the kinematics' curvature). Never below
         that bound where the rows have one (a step at it is accepted unchecked); without one, after
-        ``MAX_SHRINKS`` failures the sample gets h = 0.
+        ``MAX_SHRINKS`` failures the sample gets h = 0. Past the ``deadline`` no further check starts: the
+        failing samples take that bound (0 without one) at once.
         """
         allowance = _check_allowance(rows)  # (C, B)
         tau = approach_rounding(vt)  # (B,): as in the tangent bound, a step may sink by h τ
@@ -275,6 +283,8 @@ class CASF(ConstraintHandler):
             bad = failed if proven is None else failed & (h > proven)
             if not bool(bad.any()):
                 return h
+            if _past(deadline):
+                break
             cut = 0.5 * h if rows.curvature is None else _cut_step(h, loss, allowance, last)
             last = (h, loss)
             h = torch.where(bad, torch.maximum(cut, torch.minimum(proven, h)), h)
@@ -342,6 +352,11 @@ class CASF(ConstraintHandler):
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
+
+
+def _past(deadline: float | None) -> bool:
+    """Whether a ``time.perf_counter()`` deadline is set and has passed."""
+    return deadline is not None and time.perf_counter() >= deadline
 
 
 def _check_allowance(rows: ConstraintRows) -> Tensor:
