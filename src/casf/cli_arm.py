@@ -168,7 +168,8 @@ def _budget(ms: float | None) -> float | None:
 
 
 BUDGET_HELP = ("wall-clock budget per streamed action for the barrier's Euler sub-steps, ms: no sub-step starts that would "
-               "end after it (at least one runs; the rest of the step is held, which is safe). Default: none")
+               "end after it, nor, inside a sub-step, another end-of-step check or a slide (at least one sub-step runs; what "
+               "is not proven safe in time is held, which is safe). Default: none")
 
 
 def _robot_and_task(parser, robot: str = "panda") -> None:
