@@ -76,7 +76,8 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     about half the control steps that reach the budget). With a ``deadline`` (a ``clock()`` reading,
     seconds) no pass starts that would end after it if it took as long as the pass before: a
     wall-clock budget for a real-time loop, at least one pass, what is left of dt held as above;
-    the handler gets the deadline too (its own search for a step stops there).
+    the handler gets the deadline too (its own search for a step stops there; it reads it against
+    ``time.perf_counter``, the default clock).
     """
     remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
     t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
