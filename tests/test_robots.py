@@ -60,7 +60,7 @@ def test_kinematics_match_mujoco_autograd_and_each_other(robot):
     assert robot.body_points(q.reshape(2, 3, -1)).shape == (2, 3, robot.num_points, 3)
 
 
-def test_mujoco_frames_are_reused_only_for_the_same_configuration(panda):
+def test_mujoco_frames_and_end_effector_are_reused_only_for_the_same_configuration(panda):
     q = random_q(panda, 1, 3)
     first = panda.frames(q)
     assert panda.frames(q.clone())[1] is first[1]  # equal values: the kept answer
