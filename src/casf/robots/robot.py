@@ -78,6 +78,8 @@ class Robot(nn.Module):
         self.register_buffer("ee_lever", torch.as_tensor(self._levers(torch.zeros(1, 3, dtype=torch.float64),
                                                                       torch.tensor([self.ee_index]), self.ee_moves[None])))
         self._joints = np.argsort(self._mj_model.jnt_qposadr)  # joint ids in the order of q
+        self._qpos_index = self._mj_model.jnt_qposadr[self._joints]  # where q goes in qpos ...
+        self._dof_index = self._mj_model.jnt_dofadr[self._joints]  # ... and its columns in MuJoCo's (3, nv) Jacobians
         self._mj_data = None
         self._last_frames = LastAnswer()  # of the last mujoco_frames call
         self._last_ee = LastAnswer()  # of the last mujoco_ee call
@@ -154,11 +156,11 @@ class Robot(nn.Module):
         x, jac = np.empty((q.shape[0], 3)), np.empty((q.shape[0], 3, self.dof))
         full = np.empty((3, model.nv))
         for b, row in enumerate(q.detach().double().numpy()):
-            data.qpos[model.jnt_qposadr[self._joints]] = row
+            data.qpos[self._qpos_index] = row
             mujoco.mj_kinematics(model, data)
             mujoco.mj_comPos(model, data)
             mujoco.mj_jacBody(model, data, full, None, self.ee_index)
-            x[b], jac[b] = data.xpos[self.ee_index], full[:, model.jnt_dofadr[self._joints]]
+            x[b], jac[b] = data.xpos[self.ee_index], full[:, self._dof_index]
         return self._last_ee.put(q, (torch.from_numpy(x).to(q), torch.from_numpy(jac).to(q)))
 
     def _mujoco_data(self):

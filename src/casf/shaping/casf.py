@@ -227,23 +227,26 @@ class CASF(ConstraintHandler):
         xt, vt = _batch_last(x), _batch_last(v)
         ut, rows = self._shaped_t(xt, vt)
         h = dt
+        allowance = tau = None  # the end-of-step check's tolerances (checked rows only), shared with the slide's check
         if self.schedule == "barrier":
             h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
             if rows.checked is not None:
-                h = self._check_step_t(xt, ut, vt, rows, h, deadline)
+                allowance, tau = _check_allowance(rows), approach_rounding(vt)
+                h = self._check_step_t(xt, ut, vt, rows, h, allowance, tau, deadline)
         x_next = xt + h * ut
         if self.slide and bool((h < dt).any()) and not _past(deadline):  # slide implies the barrier schedule
-            s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt)
+            s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt, allowance, tau)
             x_next, h = x_next + s * along, h + s
         return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
 
     def _slide_t(self, xt: Tensor, x_next: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
-                 dt: Tensor) -> tuple[Tensor, Tensor]:
+                 dt: Tensor, allowance: Tensor | None, tau: Tensor | None) -> tuple[Tensor, Tensor]:
         """Batch last: the slide (s (B), u′ (D, B)) of :func:`casf.shaping.steps.slide` after the cut step x → x_next (D, B);
-        checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:meth:`_check_end_t`)."""
+        checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:meth:`_check_end_t`, with
+        the step's own tolerances ``allowance`` and ``tau``; None where no row is checked)."""
         s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION, self._slide_weight_t(xt))
-        if rows.checked is not None and bool((s > 0).any()):
-            failed = self._check_end_t(x_next + s * along, rows, h + s, approach_rounding(vt), _check_allowance(rows))[1]
+        if allowance is not None and bool((s > 0).any()):
+            failed = self._check_end_t(x_next + s * along, rows, h + s, tau, allowance)[1]
             s = torch.where(failed, torch.zeros_like(s), s)
         return s, along
 
@@ -260,8 +263,8 @@ class CASF(ConstraintHandler):
         deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
 
-    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
-                      deadline: float | None = None) -> Tensor:
+    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor, allowance: Tensor,
+                      tau: Tensor, deadline: float | None = None) -> Tensor:
         """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
 
         A failed step is cut and checked again: halved for non-convex fields (whose losses may be
@@ -270,10 +273,9 @@ class CASF(ConstraintHandler):
         the structure of their proven bound (first order plus the kinematics' curvature). Never below
         that bound where the rows have one (a step at it is accepted unchecked); without one, after
         ``MAX_SHRINKS`` failures the sample gets h = 0. Past the ``deadline`` no further check starts: the
-        failing samples take that bound (0 without one) at once.
+        failing samples take that bound (0 without one) at once. ``allowance`` θ d⁺ (C, B) and ``tau`` (B,) are
+        the check's tolerances (:meth:`_check_end_t`).
         """
-        allowance = _check_allowance(rows)  # (C, B)
-        tau = approach_rounding(vt)  # (B,): as in the tangent bound, a step may sink by h τ
         proven = None  # computed at the first failed check (most steps pass at once)
         last = None  # the previous failed (h, losses)
         for _ in range(MAX_SHRINKS + 1):
