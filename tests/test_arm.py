@@ -206,7 +206,9 @@ def test_one_ur5e_episode_end_to_end(ur5e, tmp_path):
     policy = train_arm(demos, tmp_path / "p", arm_config(demos, steps=50, hidden=32, depth=1, warmup_steps=5), progress=False)
     rows, runs = run_arm(ur5e, "hammer", "free", policy, episodes=1, methods=["casf-barrier"], progress=False, log=lambda line: None,
                          track=0.5)
-    assert rows[1]["collision_rate"] == 0 and runs.results["casf-barrier"][0].q.shape[1] == 6
+    q = torch.as_tensor(runs.results["casf-barrier"][0].q)
+    assert q.shape[1] == 6 and len(q) > 10 and torch.isfinite(q).all()
+    assert rows[1]["joint_limit_violations"] == 0 and ur5e.joint_limits(q).min() > -1e-3  # measured q, under physics
     assert rows[1]["params"]["track"] == 0.5  # the override reaches the handler's parameters
 
 

@@ -27,9 +27,9 @@ def test_cbf_satisfies_every_constraint_and_matches_the_solver(seed, dim, k, gam
     fast = CBFQP(spheres, gamma=gamma)
     u = fast(x, v)
     d, n = spheres.components(x)
-    slack = fast.last_slack  # > 0 only where the hard QP is infeasible: a state inside several spheres
-    assert ((n @ u.unsqueeze(-1)).squeeze(-1) >= -gamma * d - slack - 1e-7).all()
-    assert ((slack.amax(-1) > 1e-9) <= ((d < 0).sum(-1) >= 2)).all()
+    feasible = (d < 0).sum(-1) < 2  # inside at most one sphere: the hard QP has a solution
+    assert ((n @ u.unsqueeze(-1)).squeeze(-1) >= -gamma * d - 1e-7)[feasible].all()
+    assert (fast.last_slack.amax(-1)[feasible] <= 1e-9).all()  # slack only where the hard QP is infeasible
     slow = CBFQP(spheres, gamma=gamma, solver="quadprog", closed_form=False)(x, v)
     assert torch.allclose(u, slow, atol=1e-6)
 

@@ -30,8 +30,7 @@ def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monk
         main(argv)
     assert exit_info.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("casf: error: ") and message in err[0], err
-    assert "Traceback" not in capsys.readouterr().err
+    assert len(err) == 1 and err[0].startswith("casf: error: ") and message in err[0], err  # one line: no traceback
 
 
 def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):

@@ -48,6 +48,19 @@ def test_analytic_gradient_matches_autograd_and_is_unit(dim, seed):
         assert torch.allclose(g.norm(dim=-1), torch.ones(512, dtype=F64), atol=1e-12), name
 
 
+@pytest.mark.parametrize("dim", [2, 3, 7])
+def test_batch_last_kernels_equal_the_batch_first_ones(dim):
+    """The shapers read every field through ``_components_t`` (batch last, its own kernel on the hot fields)."""
+    x = torch.randn(257, dim, generator=torch.Generator().manual_seed(dim), dtype=F64) * 1.5
+    fields = {**make_fields(dim, 0), "two_rotated_boxes": Box([[0.1] * dim, [-0.4] * dim], [0.3] * dim,
+                                                              rotation=torch.stack([random_rotation(dim, 1), random_rotation(dim, 2)]))}
+    for name, field in fields.items():
+        d, g = field._components(x)  # (B, K), (B, K, D)
+        dt, gt = field._components_t(x.T)  # (K, B), (K, D, B)
+        assert torch.allclose(dt, d.T, atol=1e-14, rtol=0), name
+        assert torch.allclose(gt, g.permute(1, 2, 0), atol=1e-14, rtol=0), name
+
+
 def test_sphere_values():
     s = Sphere([1.0, 2.0, 3.0], 0.5)
     x = torch.tensor([[1.0, 2.0, 5.0], [1.0, 2.0, 3.25]], dtype=F64)
@@ -101,18 +114,17 @@ def test_halfspace_and_bounds():
 
 
 def test_degenerate_points_give_deterministic_unit_gradients():
-    cases = [
-        (Sphere([0.0, 0.0, 0.0], 1.0), torch.zeros(3)),
-        (Box([0.0, 0.0], [1.0, 1.0]), torch.zeros(2)),
-        (Capsule([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.2), torch.tensor([0.5, 0.0, 0.0])),
-        (Cylinder([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 2.0), torch.zeros(3)),
-        (InsideBox([-1.0, -1.0], [1.0, 1.0]), torch.zeros(2)),
+    cases = [  # (field, a point where the gradient is not defined, the fallback it takes)
+        (Sphere([0.0, 0.0, 0.0], 1.0), torch.zeros(3), [1.0, 0.0, 0.0]),  # the centre: e_0
+        (Box([0.0, 0.0], [1.0, 1.0]), torch.zeros(2), [1.0, 0.0]),  # equidistant faces: the first
+        (Capsule([0.0, 0.0, 0.0], [1.0, 0.0, 0.0], 0.2), torch.tensor([0.5, 0.0, 0.0]), [0.0, 1.0, 0.0]),  # on the segment: ⊥ axis
+        (Cylinder([0.0, 0.0, 0.0], [0.0, 0.0, 1.0], 1.0, 2.0), torch.zeros(3), [1.0, 0.0, 0.0]),  # on the axis: ⊥ axis
+        (InsideBox([-1.0, -1.0], [1.0, 1.0]), torch.zeros(2), [-1.0, 0.0]),  # equidistant walls: the first upper one
     ]
-    for field, x in cases:
+    for field, x, fallback in cases:
         for dtype in (torch.float32, F64):
             g = field.gradient(x.to(dtype))
-            assert torch.isfinite(g).all() and torch.allclose(g.norm(), torch.tensor(1.0, dtype=dtype)), type(field)
-            assert torch.equal(g, field.gradient(x.to(dtype))), type(field)
+            assert torch.equal(g, torch.tensor(fallback, dtype=dtype)), type(field)
 
 
 @given(st.sampled_from([(), (5,), (3, 4)]), st.integers(0, 10_000))

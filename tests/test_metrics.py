@@ -42,8 +42,9 @@ def test_masked_frechet_ignores_what_lies_by_the_obstacle():
     def clearance(p):
         return np.linalg.norm(p, axis=-1) - 0.3
 
-    assert masked_frechet(detour, reference, clearance, delta=0.02) < 0.36
-    assert discrete_frechet(arc_length_resample(detour), arc_length_resample(reference)) >= 0.35
+    masked = masked_frechet(detour, reference, clearance, delta=0.02)
+    plain = discrete_frechet(arc_length_resample(detour), arc_length_resample(reference))
+    assert plain >= 0.35 and masked < 0.25 and masked < plain - 0.1  # (what is left: the detour's longer arc shifts the pairs)
     assert math.isnan(masked_frechet(detour, reference, lambda p: -np.ones(len(p))))
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from casf import CASF, Box, Sphere
+from casf import Box, Sphere
 from casf.bench.sdf import shaping_comparison
 from casf.bench.sdf_scenes import u_shape
 from casf.fields.neural import NeuralSDF
@@ -98,7 +98,11 @@ def test_learned_non_convex_obstacle_shapes_as_safely_as_the_exact_one():
     field, metrics = fitted(exact, [-0.6, -0.6], [0.6, 0.6], SDFFitConfig(hidden=64, depth=3, steps=1500, batch_size=2048))
     result = shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"], starts=64)
     assert result["mpd_exact"] == 0.0 and result["mpd_learned"] == 0.0, result
-    assert isinstance(CASF(field, schedule="barrier")(torch.zeros(3, 2), torch.ones(3, 2)), torch.Tensor)
+    # not by stopping: as many rollouts reach the goal round the learned U as round the exact one (measured 8 and 6 of 64)
+    assert result["reached_learned"] > 0.0 and result["reached_learned"] >= result["reached_exact"] - 0.1, result
+    x = torch.stack([torch.linspace(-0.3, 0.3, 7), torch.full((7,), -0.9)], -1)  # unshaped, the same field: into the U
+    crossed = torch.stack([x + s * (torch.tensor([0.0, 0.9]) - x) for s in torch.linspace(0, 1, 200)])
+    assert exact(crossed.double()).min() < -0.1
 
 
 def test_sdf_figures_are_written(tmp_path, sphere_fit):

@@ -133,7 +133,14 @@ def test_streaming_yields_the_batch_actions_and_act_replans_every_horizon():
     assert batch.shape == (1, 3, 2) and torch.equal(torch.stack(streamed, 1), batch)
     policy.reset()
     first = policy.act(obs[:, 0], start)  # history = two copies of obs[:, 0]
-    assert torch.equal(first, policy.predict(obs[:, [0, 0]], start)[:, 0])
+    plan = policy.predict(obs[:, [0, 0]], start)  # (1, T_a, 2)
+    assert torch.equal(first, plan[:, 0])
+    horizon = policy.config.action_horizon
+    moved = start + 0.05  # the measured action the next plan starts from
+    rest = [policy.act(obs[:, 1], moved) for _ in range(horizon)]  # T_a − 1 more of the first plan, then a new one
+    assert all(torch.equal(a, plan[:, i]) for i, a in zip(range(1, horizon), rest[:-1]))
+    history = obs[:, [1, 1]]  # the T_o = 2 observations recorded last
+    assert torch.equal(rest[-1], policy.predict(history, moved)[:, 0]) and not torch.equal(rest[-1], first)
 
 
 def test_a_plan_encodes_its_history_once_and_streams_the_plain_euler_integration():
@@ -373,7 +380,7 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     out = tmp_path / "lasa.json"
     cmd = [sys.executable, "-m", "casf.cli", "bench", "lasa", "--quick", "--cache", str(tmp_path / "cache"), "--json", str(out),
            "--trajectories", str(tmp_path / "t.npz"), "--plots", str(tmp_path / "plots"), "--no-progress"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "MPLBACKEND": "Agg"})
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=240, env={**os.environ, "MPLBACKEND": "Agg"}, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     report = json.loads(out.read_text())
     assert {r["method"] for r in report["rows"]} == {"none", "projection", "cbf", "casf", "casf-barrier", "casf-directional"}
@@ -383,8 +390,8 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
     assert re.fullmatch("[0-9a-f]{64}", source["sha256"])  # the code's own digest, checkout or not
     if (root / ".git").exists():  # a checkout: the JSON names the commit it ran from
         assert re.fullmatch("[0-9a-f]{40}", source["commit"])
-    barrier = next(r for r in report["rows"] if r["method"] == "casf-barrier")
-    assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0
+    barrier, unshaped = (next(r for r in report["rows"] if r["method"] == m) for m in ("casf-barrier", "none"))
+    assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0 and unshaped["mpd"] > 0.0  # the obstacle is in the way
     assert "masked F.D. vs unshaped SFP" in done.stdout
     assert (tmp_path / "plots" / "lasa_Sshape.png").stat().st_size > 10_000
     import numpy as np

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 DATA = os.environ.get("CASF_PUSHT_ZARR", "")
-pytestmark = pytest.mark.skipif(not Path(DATA).exists(), reason="CASF_PUSHT_ZARR is not set to the PushT demonstrations")
+pytestmark = pytest.mark.skipif(not DATA or not Path(DATA).exists(), reason="CASF_PUSHT_ZARR is not set to the PushT demonstrations")
 
 
 @pytest.fixture(scope="module")
@@ -84,13 +84,21 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     for r in rows:
         assert r["episodes"] == 3 and 0.0 <= r["coverage"] <= 1.0 and r["path_length"] >= 0.0
     # the barrier's commanded positions never enter the inflated obstacle (the shaped flow in pixels)
-    handler = pusht_handler("casf-barrier", scenario, policy)  # float64, as the benchmark shapes
+    # Starts 0.5 px outside the inflated circle (50 + 15 px) all round it: whichever way the policy moves, some
+    # unshaped commands enter; the barrier's never do.
     fields = pixel_fields(scenario)
-    policy.reset()
-    start = torch.tensor([[380.0 - 50.0 - 15.0 - 30.0, 380.0]], dtype=torch.float64)  # left of the circle, 30 px clear
-    obs = torch.cat([start, torch.tensor([[256.0, 300.0, 0.5 ** 0.5, 0.5 ** 0.5]], dtype=torch.float64)], -1).float()
-    actions = torch.stack([policy.act(obs, start, handler) for _ in range(16)])
-    assert actions.dtype == torch.float64 and min(f(actions).min().item() for f in fields) > 0.0
+    angle = torch.arange(16, dtype=torch.float64) * (2 * torch.pi / 16)
+    start = torch.tensor([380.0, 380.0], dtype=torch.float64) + 65.5 * torch.stack([angle.cos(), angle.sin()], -1)  # (16, 2)
+    block = torch.tensor([256.0, 300.0, 0.5 ** 0.5, 0.5 ** 0.5], dtype=torch.float64).expand(16, 4)
+    obs = torch.cat([start, block], -1).float()
+    clearance = {}
+    for method in ("none", "casf-barrier", "casf-directional"):
+        handler = None if method == "none" else pusht_handler(method, scenario, policy)  # float64, as the benchmark shapes
+        policy.reset()
+        actions = torch.stack([policy.act(obs, start, handler) for _ in range(16)])  # (16 steps, 16 starts, 2)
+        clearance[method] = min(f(actions).min().item() for f in fields)
+        assert actions.dtype == torch.float64
+    assert clearance["none"] < 0.0 < min(clearance["casf-barrier"], clearance["casf-directional"]), clearance
     assert all(r["min_command_clearance"] >= 0.0 for r in rows if r["method"] in ("cbf", "casf-barrier", "casf-directional"))
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
     # intervals and per-episode values in every row; every CASF variant against every baseline, on the same seeds

@@ -46,6 +46,24 @@ def test_metric_is_symmetric_positive_definite_and_solves(scene):
 
 
 @given(scenes())
+def test_metric_is_the_documented_sum_over_the_spheres(scene):
+    """M = I + Σ_k w_k [max(α_k, β_k) n_k n_kᵀ + β_k (I − n_k n_kᵀ)], w = exp(−κ d²), α = α0 / d on the barrier,
+    built here from the spheres' own distances and normals (where the tangent floor does not bind)."""
+    shaper, x, _ = scene
+    shaper.directional = False
+    sphere = shaper.constraints.fields[0]
+    d, g = sphere.components(x)  # (B, K), (B, K, D)
+    w = torch.exp(-shaper.kappa * d * d)
+    alpha = shaper.alpha / d if shaper.schedule == "barrier" else shaper.alpha.expand_as(d)
+    beta = shaper.beta.expand_as(d)
+    eye = torch.eye(x.shape[-1], dtype=F64)
+    nn = g.unsqueeze(-1) * g.unsqueeze(-2)  # (B, K, D, D)
+    expected = eye + (w[..., None, None] * (torch.maximum(alpha, beta)[..., None, None] * nn + beta[..., None, None] * (eye - nn))).sum(1)
+    unfloored = 1 + (w * beta).sum(-1) > shaper.tangent_floor + 1e-9
+    assert torch.allclose(shaper.metric(x)[unfloored], expected[unfloored], rtol=1e-9, atol=1e-12)
+
+
+@given(scenes())
 def test_matches_a_dense_solve(scene):
     shaper, x, v = scene
     m = shaper.metric(x, v)
@@ -58,7 +76,8 @@ def test_identity_far_from_constraints(scene):
     kappa = shaper.kappa.min().item()
     centres = shaper.constraints.fields[0].center
     far = centres.mean(0) + (centres.norm(dim=-1).max() + 1.0 + 5 / math.sqrt(kappa)) * torch.nn.functional.normalize(v, dim=-1)
-    assert torch.allclose(shaper(far, v), v, atol=1e-6)
+    towards = -v  # heading back to the spheres: a directional gate is open, so only the distance makes it the identity
+    assert torch.allclose(shaper(far, towards), towards, atol=1e-6)
 
 
 @given(st.integers(0, 10_000), st.sampled_from(["paper", "barrier"]), st.floats(-0.8, 3.0))
@@ -73,11 +92,16 @@ def test_approach_speed_never_grows_with_one_constraint(seed, schedule, beta):
     inward = approach < 0
     assert (shaped[inward].abs() <= approach[inward].abs() + 1e-12).all()
     assert (shaped * approach >= -1e-12).all()  # never reversed either
+    w = torch.exp(-5.0 * d.clamp_min(0) ** 2)
     if schedule == "barrier":  # |ṽ·n| <= |v·n| d / (d + w α0) outside
         out = inward & (d > 0)
-        w = torch.exp(-5.0 * d.clamp_min(0) ** 2)
         bound = approach.abs() * d / (d + w * 0.1)
         assert (shaped[out].abs() <= bound[out] + 1e-12).all()
+    # exactly: M n = (1 + w max(α(d), β)) n for one constraint (where the tangent floor 1 + wβ >= 0.25 does not bind)
+    alpha = 0.1 / d if schedule == "barrier" else torch.full_like(d, 20.0)
+    kept = (d > 0) & (1 + w * beta > 0.25 + 1e-9)
+    expected = approach / (1 + w * torch.clamp_min(alpha, beta))
+    assert torch.allclose(shaped[kept], expected[kept], rtol=1e-9, atol=1e-12)
 
 
 @given(scenes())
@@ -293,7 +317,23 @@ def test_max_euler_step_on_and_inside_a_constraint_is_finite_and_documented():
     assert corner.constraints(x1)[0].min() >= -1e-15
 
 
-def test_max_euler_step_is_zero_when_the_executed_velocity_would_go_deeper():
+def test_the_step_bound_is_zero_on_or_inside_a_row_the_step_approaches():
+    """steps.step_bound: h = 0 where d <= 0 and u goes deeper; θ d / a outside; departing rows allow what keeps them."""
+    from casf.fields import ConstraintRows
+    from casf.shaping.steps import step_bound
+
+    d = torch.tensor([[0.0, -0.1, 0.5, 0.0, -0.1]], dtype=F64)  # one row, five samples (R, B)
+    n = torch.tensor([0.0, 1.0], dtype=F64)[None, :, None].expand(1, 2, 5)  # (R, D, B)
+    ut = torch.tensor([[0.0] * 5, [-2.0, -2.0, -2.0, 2.0, 2.0]], dtype=F64)  # approaching (a = 2) thrice, then departing
+    linear = step_bound(ConstraintRows(d, n), ut, ut, theta=0.5)
+    assert linear[:2].tolist() == [0.0, 0.0] and linear[2].item() == pytest.approx(0.5 * 0.5 / 2.0)
+    assert torch.isinf(linear[3:]).all()
+    curved = step_bound(ConstraintRows(d, n, curvature=torch.full((1, 5), 3.0, dtype=F64)), ut, ut, theta=0.5)
+    assert curved[:2].tolist() == [0.0, 0.0] and 0.0 < curved[2].item() < linear[2].item()
+    assert curved[3:].tolist() == pytest.approx([2.0 / (3.0 * 2.0 ** 2)] * 2)  # departing: d(x + h u) >= d while 2h >= 3 (2h)²
+
+
+def test_max_euler_step_is_the_tangent_bound_when_barely_shaped():
     shaper = CASF(Sphere([0.0, 0.0], 1.0), schedule="paper")
     barrier = CASF(Sphere([0.0, 0.0], 1.0), schedule="barrier", alpha=1e-300, kappa=1e-6)  # almost no shaping outside
     x = torch.tensor([[0.0, 1.0 + 1e-3]], dtype=F64)
