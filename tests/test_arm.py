@@ -223,6 +223,8 @@ def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, caps
         (["gen-demos", "--task", "hammer", "--posture-noise", "-1"], "--posture-noise must be >= 0"),
         (["train", "arm", "--robot", "ur5e", "--task", "hammer", "--demos", str(demos), "--out", str(tmp_path / "x")],
          "holds panda/hammer demonstrations"),
+        (["train", "arm", "--task", "hammer", "--demos", str(tmp_path / "none"), "--out", str(tmp_path / "x")],
+         "demonstrations not found"),
         (["bench", "arm", "--robot", "ur5e", "--task", "hammer", "--policy", str(policy)], "policy for robot 'panda'"),
         (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", str(bad_scene)], "not valid JSON"),
         (["bench", "arm", "--task", "hammer", "--policy", str(policy), "--scenario", "nowhere"], "unknown scenario"),

@@ -14,6 +14,7 @@ from casf.cli import main
 
 @pytest.mark.parametrize("argv, message", [
     (["bench", "barrier", "--scenes", "nope"], "unknown barrier scene 'nope'"),
+    (["bench", "sdf", "--scenes", "nope"], "unknown SDF scene 'nope'; choose from sphere, vase, box, torus, link, u-shape"),
     (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "Nope"),
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),

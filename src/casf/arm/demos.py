@@ -209,6 +209,8 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
 
 def load_demos(path: str | Path) -> ArmDemos:
     """Demonstrations written by :func:`save_demos` (a clear error for a missing or foreign file)."""
+    if not (Path(path).is_file() or Path(f"{path}.safetensors").is_file()):
+        raise FileNotFoundError(f"demonstrations not found: {path} (make them with `casf gen-demos`)")
     tensors, meta = load_checkpoint(path, DEMOS_KIND)
     ends = tensors["episode_ends"].numpy()
     starts = np.concatenate([[0], ends[:-1]])

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from casf.bench.sdf_scenes import FIELD_SCENES, MESH_SCENES, scene_mesh, u_shape
+from casf.bench.sdf_scenes import FIELD_SCENES, SCENES, scene_mesh, u_shape
 from casf.fields import DistanceField, Sphere
 from casf.fields.neural import NeuralSDF
 from casf.fields.sdf_fit import SDFFitConfig, SDFSamples, fit_sdf, samples_from_field, samples_from_mesh, samples_from_points
@@ -20,6 +20,8 @@ def load_source(source: str, n: int, seed: int, unsigned: bool = False) -> tuple
     """(samples, mesh or None, exact field or None) for "scene:<name>", a point cloud .npz (points, normals) or a mesh file."""
     if source.startswith("scene:"):
         name = source[6:]
+        if name not in SCENES:
+            raise ValueError(f"unknown SDF scene {name!r}; choose from {', '.join(SCENES)}")
         if name in FIELD_SCENES or name == "sphere":
             exact = u_shape() if name == "u-shape" else Sphere([0.0, 0.0, 0.0], 0.4)
             box = 0.6 if name == "u-shape" else 0.5
@@ -29,7 +31,7 @@ def load_source(source: str, n: int, seed: int, unsigned: bool = False) -> tuple
         return samples_from_mesh(mesh, n, seed, unsigned), mesh, None
     path = Path(source)
     if not path.is_file():
-        raise ValueError(f"{source}: no such file (or use scene:<{'|'.join(('sphere', *MESH_SCENES, *FIELD_SCENES))}>)")
+        raise ValueError(f"{source}: no such file (or use scene:<{'|'.join(SCENES)}>)")
     if path.suffix == ".npz":
         data = np.load(path)
         if "points" not in data or "normals" not in data:

@@ -8,6 +8,7 @@ from casf.fields.polygon import Polygon
 
 MESH_SCENES = ("vase", "box", "torus", "link")
 FIELD_SCENES = ("u-shape",)
+SCENES = ("sphere", *MESH_SCENES, *FIELD_SCENES)  # every name of "scene:<name>"
 
 
 def vase_mesh(sections: int = 64):
