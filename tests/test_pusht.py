@@ -70,6 +70,9 @@ def test_load_pusht_shapes_and_action_range(demos):
 def test_load_pusht_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match="nowhere.zarr"):
         load_pusht(tmp_path / "nowhere.zarr")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="empty is not a zarr store"):
+        load_pusht(tmp_path / "empty")
     import zarr
 
     group = zarr.open_group(str(tmp_path / "partial.zarr"), mode="w", zarr_format=2)

@@ -55,7 +55,10 @@ def load_pusht(path: str | Path, episodes: Sequence[int] | None = None, images: 
         import zarr
     except ImportError as err:
         raise ImportError('PushT data needs zarr: pip install "casf[pusht]"') from err
-    store = zarr.open_group(str(path), mode="r")
+    try:
+        store = zarr.open_group(str(path), mode="r")
+    except zarr.errors.GroupNotFoundError as err:
+        raise ValueError(f"{path} is not a zarr store (the PushT demonstrations: pusht_cchi_v7_replay.zarr)") from err
     for key in REQUIRED_KEYS + (("data/img",) if images else ()):
         if key not in store:
             raise ValueError(f"PushT store {path} has no array {key!r}")
