@@ -46,7 +46,7 @@ def load_pusht(path: str | Path, episodes: Sequence[int] | None = None, images: 
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        ValueError: the store lacks one of the arrays above (named), or an episode index is out of range.
+        ValueError: ``path`` is not a zarr store, the store lacks one of the arrays above (named), or an episode index is out of range.
     """
     path = Path(path)
     if not path.exists():
