@@ -21,6 +21,7 @@ from casf.cli import main
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
     (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
+    (["bench", "pusht", "--policy", "p", "--first-seed", "-5"], "first_seed must be a non-negative integer"),
     (["bench", "arm", "--policy", "p", "--episodes", "60", "--max-seeds", "50"], "need 1 <= --episodes <= --max-seeds"),
     (["bench", "arm", "--policy", "p", "--budget-ms", "-1"], "--budget-ms must be >= 0"),
     (["run", "--policy", "p", "--sim", "--budget-ms", "nan"], "--budget-ms must be >= 0"),

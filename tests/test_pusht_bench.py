@@ -33,11 +33,14 @@ def test_windows_start_every_chunk_at_the_agent_position():
 
 
 def test_protocols_keep_their_own_episode_count_unless_told():
-    from casf.bench.pusht import pusht_protocol
+    from casf.bench.pusht import PushTProtocol, pusht_protocol
 
     assert (pusht_protocol("sfp").first_seed, pusht_protocol("sfp").episodes, pusht_protocol("sfp").max_steps) == (500, 100, 200)
     assert (pusht_protocol("table1").first_seed, pusht_protocol("table1").episodes, pusht_protocol("table1").max_steps) == (100_000, 50, 300)
     assert pusht_protocol("sfp", 7).episodes == 7 and pusht_protocol("sfp", 7).first_seed == 500
+    assert pusht_protocol("sfp", first_seed=1000) == PushTProtocol(first_seed=1000, episodes=100, max_steps=200)
+    with pytest.raises(ValueError, match="first_seed must be a non-negative integer"):
+        pusht_protocol("table1", first_seed=-1)
     with pytest.raises(ValueError, match="unknown PushT protocol"):
         pusht_protocol("dp")
 

@@ -127,7 +127,7 @@ def cmd_bench_pusht(args) -> None:
     from casf.eval.stats import format_paired
     from casf.methods import parse_methods
 
-    protocol = pusht_protocol(args.protocol, args.episodes)  # a bad count fails before anything loads
+    protocol = pusht_protocol(args.protocol, args.episodes, args.first_seed)  # a bad count fails before anything loads
     policy = load_pusht_policy(args.policy)
     data = load_pusht(_pusht_data(args))
     threshold = float(demo_final_coverage(data).min())
@@ -423,7 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_pusht.add_argument("--obs", choices=("state", "image"), default="state")
     train_pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR)")
     train_pusht.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
-    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000 state, 25,000 image)")
+    train_pusht.add_argument("--steps", type=int, help="training steps (default 20,000 state, 50,000 image)")
     train_pusht.add_argument("--hidden", type=int)
     train_pusht.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
     train_pusht.add_argument("--resume", action="store_true", help="continue from --out/train_state.safetensors")
@@ -438,6 +438,7 @@ def build_parser() -> argparse.ArgumentParser:
     pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
                        help="table1: seeds 100000+, 300 steps, a scenario; sfp: no obstacle, seeds 500-599, 200 steps")
     pusht.add_argument("--episodes", type=int, help="episodes from the protocol's first seed (default: the protocol's, 50 for table1, 100 for sfp)")
+    pusht.add_argument("--first-seed", type=int, help="start at this seed instead of the protocol's (validation seeds, e.g. 1000)")
     pusht.add_argument("--margin", type=float, default=0.0,
                        help="extra clearance (px) of the shaped commands, for the agent's PD lag behind them")
     pusht.add_argument("--methods", help="comma-separated (default: all)")

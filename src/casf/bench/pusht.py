@@ -72,11 +72,15 @@ SFP_PROTOCOL = PushTProtocol(first_seed=500, episodes=100, max_steps=200)
 PROTOCOLS = {"table1": PushTProtocol(), "sfp": SFP_PROTOCOL}
 
 
-def pusht_protocol(name: str, episodes: int | None = None) -> PushTProtocol:
-    """Table I's protocol (``"table1"``) or the SFP reference's (``"sfp"``), with ``episodes`` from its first seed if given."""
+def pusht_protocol(name: str, episodes: int | None = None, first_seed: int | None = None) -> PushTProtocol:
+    """Table I's protocol (``"table1"``) or the SFP reference's (``"sfp"``), with ``episodes`` and ``first_seed`` if given
+    (other seeds than the protocol's: validation seeds to choose settings on, never the test seeds)."""
     if name not in PROTOCOLS:
         raise ValueError(f"unknown PushT protocol {name!r}; choose from {', '.join(PROTOCOLS)}")
-    return PROTOCOLS[name] if episodes is None else replace(PROTOCOLS[name], episodes=episodes)
+    if first_seed is not None and (not isinstance(first_seed, int) or first_seed < 0):
+        raise ValueError(f"PushT first_seed must be a non-negative integer, got {first_seed!r}")
+    changes = {k: v for k, v in (("episodes", episodes), ("first_seed", first_seed)) if v is not None}
+    return replace(PROTOCOLS[name], **changes)
 
 
 def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
@@ -87,8 +91,8 @@ def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
     60,000-step one 0.829; with (cos θ, sin θ) the 20,000-step policy scores 0.866.
     ``obs="image"``: (agent xy, the 96 × 96 frame), the CNN of :mod:`casf.policy.vision` in the encoder
     slot, random crops, and the block's pose as an auxiliary target of the image features
-    (:func:`block_pose_targets`), 25,000 steps of 64 (70 min on one thread beside other jobs). Validation
-    seeds 1000–1099: 0.747; 0.637 at 10,000 steps, where the same network without the target scored 0.548.
+    (:func:`block_pose_targets`), 50,000 steps of 64 (80 min on one thread). Validation seeds 1000–1099:
+    0.815; 0.747 at 25,000 steps, 0.637 at 10,000, where the same network without the target scored 0.548.
     (``displaced_obs`` is off: on LASA it made tracking and recovery worse.)
     """
     if obs not in OBSERVATIONS:
@@ -96,7 +100,7 @@ def pusht_config(obs: str = "state", **overrides) -> SFPConfig:
     base = dict(obs_dim=STATE_FEATURES, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8, hidden=256, depth=4, steps=20_000,
                 batch_size=256, lr=1e-3, warmup_steps=500, sigma0=0.05, gain=2.0, steps_per_action=2)
     if obs == "image":
-        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=25_000, aux_dim=4)
+        base.update(obs_dim=IMAGE_FEATURES, encoder="image", batch_size=64, steps=50_000, aux_dim=4)
     return SFPConfig(**{**base, **overrides})
 
 
