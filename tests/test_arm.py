@@ -62,7 +62,7 @@ def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
     assert (loaded.robot, loaded.task, loaded.seeds) == ("ur5e", "pillar", demos.seeds)
     for a, b in zip(loaded.targets, demos.targets):
         np.testing.assert_array_equal(a, b)
-    with pytest.raises(ValueError, match="checkpoint"):
+    with pytest.raises(FileNotFoundError, match="demonstrations not found"):
         load_demos(tmp_path / "missing.safetensors")
 
 
