@@ -209,7 +209,7 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
 
 def load_demos(path: str | Path) -> ArmDemos:
     """Demonstrations written by :func:`save_demos` (a clear error for a missing or foreign file)."""
-    if not (Path(path).is_file() or Path(f"{path}.safetensors").is_file()):
+    if not (Path(path) if Path(path).suffix == ".safetensors" else Path(f"{path}.safetensors")).is_file():  # as load_checkpoint reads it
         raise FileNotFoundError(f"demonstrations not found: {path} (make them with `casf gen-demos`)")
     tensors, meta = load_checkpoint(path, DEMOS_KIND)
     ends = tensors["episode_ends"].numpy()

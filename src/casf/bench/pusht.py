@@ -66,6 +66,8 @@ class PushTProtocol:
         for name in ("episodes", "max_steps"):
             if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
                 raise ValueError(f"PushT {name} must be a positive integer, got {getattr(self, name)!r}")
+        if not isinstance(self.first_seed, int) or self.first_seed < 0:
+            raise ValueError(f"PushT first_seed must be a non-negative integer, got {self.first_seed!r}")
 
 
 SFP_PROTOCOL = PushTProtocol(first_seed=500, episodes=100, max_steps=200)
@@ -77,8 +79,6 @@ def pusht_protocol(name: str, episodes: int | None = None, first_seed: int | Non
     (other seeds than the protocol's: validation seeds to choose settings on, never the test seeds)."""
     if name not in PROTOCOLS:
         raise ValueError(f"unknown PushT protocol {name!r}; choose from {', '.join(PROTOCOLS)}")
-    if first_seed is not None and (not isinstance(first_seed, int) or first_seed < 0):
-        raise ValueError(f"PushT first_seed must be a non-negative integer, got {first_seed!r}")
     changes = {k: v for k, v in (("episodes", episodes), ("first_seed", first_seed)) if v is not None}
     return replace(PROTOCOLS[name], **changes)
 
