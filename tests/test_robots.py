@@ -229,7 +229,7 @@ def test_past_its_deadline_the_arm_barrier_starts_no_slide_and_mujoco_sees_no_co
 
         def euler_step(self, q, v, dt):
             checks.clear()
-            out = shaper.euler_step(q, v, dt) if self.deadline is None else shaper.euler_step(q, v, dt, deadline=self.deadline)
+            out = shaper.euler_step(q, v, dt, deadline=self.deadline)
             self.per_step.append(len(checks))
             return out
 
