@@ -171,6 +171,8 @@ def _lasa_setup(args):
         overrides["gain"] = args.gain
     if args.sigma0 is not None:
         overrides["sigma0"] = args.sigma0
+    if args.action_horizon is not None:
+        overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
               "detour_decay")
     protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
@@ -308,6 +310,8 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train-steps", type=int, default=0, help="override the training steps")
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
+    parser.add_argument("--action-horizon", type=int, default=None,
+                        help="override the actions executed per plan, T_a (default 13 of the 16 planned)")
     parser.add_argument("--observation", choices=("position-velocity", "position"), default="position-velocity",
                         help="what the policy observes per step")
     parser.add_argument("--start-copies", type=int, default=0,
