@@ -311,7 +311,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
-                        help="override the actions executed per plan, T_a (default 13 of the 16 planned)")
+                        help="override the actions executed per plan, T_a (default 8 of the 16 planned)")
     parser.add_argument("--observation", choices=("position-velocity", "position"), default="position-velocity",
                         help="what the policy observes per step")
     parser.add_argument("--start-copies", type=int, default=0,

@@ -114,12 +114,11 @@ METHOD_PARAMS: dict[str, dict] = {
 
 
 def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:
-    """The default SFP for one LASA shape: obs = (x, ẋ) (or x) × 2, chunks of 16 positions, 13 executed.
+    """The default SFP for one LASA shape: obs = (x, ẋ) (or x) × 2, chunks of 16 positions, 8 executed.
 
-    13 executed actions per plan (T_a) were chosen on the validation fold (train on demonstrations
-    0–4, hold out 5; 10 starts; mean masked F.D. of CBF-QP / barrier / directional over the 9 paper
-    shapes): T_a = 8 0.449 / 0.325 / 0.503, 10 0.428 / 0.299 / 0.492, 12 0.503 / 0.298 / 0.361,
-    13 0.357 / 0.270 / 0.393, 14 0.464 / 0.284 / 0.441, 15 0.444 / 0.408 / 0.457; 2 and 4 worse.
+    The 8 executed actions per plan (T_a, ``--action-horizon``) stay: 13 looked better on one
+    validation fold and not on a second one nor on the test fold (docs/experiments.md, "LASA: the
+    actions executed per plan").
 
     ``displaced``: train with the positions in the observations displaced by the flow's initial
     offset (:class:`casf.policy.SFPConfig`). It makes a toy policy return to its line within a
@@ -128,7 +127,7 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     """
     protocol = protocol or LasaProtocol()
     base = dict(obs_dim=2 if protocol.observation == "position" else 4, action_dim=2, obs_horizon=2, pred_horizon=16,
-                action_horizon=13, hidden=256, depth=3, steps=2000, batch_size=256, lr=1e-3, warmup_steps=100,
+                action_horizon=8, hidden=256, depth=3, steps=2000, batch_size=256, lr=1e-3, warmup_steps=100,
                 displaced_obs=(0, 1) if displaced else (), sigma0=DISPLACED_SIGMA0 if displaced else 0.05)
     return SFPConfig(**{**base, **overrides})
 
