@@ -74,6 +74,24 @@ def test_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
     assert detour != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
 
 
+def test_the_actions_executed_per_plan_share_one_cached_policy(tmp_path):
+    """T_a is how a policy runs, not how it trains: one cache entry, loaded to execute the T_a asked for."""
+    from casf.bench.lasa import lasa_config, trained_policy
+
+    shape, protocol = load_lasa("Line"), LasaProtocol(detour_copies=0)
+    tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8)
+    eight, thirteen = lasa_config(protocol, **tiny), lasa_config(protocol, action_horizon=13, **tiny)
+    key = policy_cache_path(shape, protocol, eight, tmp_path)
+    assert key == policy_cache_path(shape, protocol, thirteen, tmp_path)
+    assert key != policy_cache_path(shape, protocol, lasa_config(protocol, **{**tiny, "steps": 4}), tmp_path)  # training does
+    trained = trained_policy(shape, protocol, thirteen, tmp_path, progress=False)  # trains and caches
+    loaded = trained_policy(shape, protocol, eight, tmp_path, progress=False)  # the same file, run with T_a = 8
+    assert (trained.config.action_horizon, loaded.config.action_horizon) == (13, 8)
+    torch.testing.assert_close(dict(loaded.state_dict()), dict(trained.state_dict()))
+    obs, start = torch.zeros(1, 2, 4), shape.demos[0][:1].float()
+    assert len(list(loaded.stream(obs, start))) == 8 and len(list(trained.stream(obs, start))) == 13
+
+
 def test_per_shape_tuning_never_picks_a_violating_setting():
     grid = TUNING_GRIDS["cbf"]
     outcomes = {g["gamma"]: (mfd, mpd) for g, mfd, mpd in zip(grid, (0.1, 0.2, 0.3, 0.4, 0.5, 0.6), (0.01, 0.0, 0.0, 0.02, 0.0, 0.0))}

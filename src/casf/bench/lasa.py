@@ -22,7 +22,7 @@ import contextlib
 import hashlib
 import json
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -145,22 +145,29 @@ def observe_path(positions: Tensor, dt: float, observation: str) -> Tensor:
 
 
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
-    """Where the policy for (shape, data protocol, config) is cached: a hash of everything that defines it."""
+    """Where the policy for (shape, data protocol, config) is cached: a hash of everything that defines it.
+
+    T_a (``action_horizon``) is how the policy is run, not trained: every T_a shares the policy of the
+    default one (whose key is the one policies had before T_a could be chosen).
+    """
     data = {"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos, "observation": protocol.observation}
     if protocol.start_copies:  # (keys without it are the policies cached before it existed)
         data.update(start_copies=protocol.start_copies, start_sigma=protocol.start_sigma)
     if protocol.detour_copies:
         data.update(detour_copies=protocol.detour_copies, detour_sigma=protocol.detour_sigma, detour_decay=protocol.detour_decay)
-    key = json.dumps({**data, "config": config.to_dict(), "version": CACHE_VERSION}, sort_keys=True)
+    trained = replace(config, action_horizon=SFPConfig.action_horizon).to_dict()
+    key = json.dumps({**data, "config": trained, "version": CACHE_VERSION}, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
 
 
 def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, progress: bool = True) -> StreamingFlowPolicy:
-    """The cached policy, or a newly trained one (then cached)."""
+    """The cached policy, or a newly trained one (then cached); it executes config's T_a per plan."""
     path = policy_cache_path(shape, protocol, config, cache)
     if path.is_file():
-        return load_policy(path)
+        policy = load_policy(path)
+        policy.config = replace(policy.config, action_horizon=config.action_horizon)
+        return policy
     torch.manual_seed(config.seed)
     demos = [shape.demos[i] for i in protocol.train_demos]
     paths = list(demos)
