@@ -64,6 +64,14 @@ def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(FileNotFoundError, match="demonstrations not found"):
         load_demos(tmp_path / "missing.safetensors")
+    sidecar = tmp_path / "d.json"  # metadata edited by hand: a missing dt, then a negative one
+    meta = json.loads(sidecar.read_text())
+    sidecar.write_text(json.dumps({k: v for k, v in meta.items() if k != "dt"}))
+    with pytest.raises(ValueError, match="lacks dt"):
+        load_demos(tmp_path / "d.safetensors")
+    sidecar.write_text(json.dumps({**meta, "dt": -1}))
+    with pytest.raises(ValueError, match="dt must be > 0, got -1"):
+        load_demos(tmp_path / "d.safetensors")
 
 
 def test_perturbed_demonstrations_leave_the_plan_and_are_labelled_with_it(panda, tmp_path):

@@ -26,6 +26,21 @@ from casf.cli import main
     (["bench", "arm", "--policy", "p", "--episodes", "60", "--max-seeds", "50"], "need 1 <= --episodes <= --max-seeds"),
     (["bench", "arm", "--policy", "p", "--budget-ms", "-1"], "--budget-ms must be >= 0"),
     (["run", "--policy", "p", "--sim", "--budget-ms", "nan"], "--budget-ms must be >= 0"),
+    (["bench", "barrier", "--steps", "0"], "--steps must be a positive number, got 0"),
+    (["bench", "barrier", "--speeds", ""], "--speeds must be comma-separated positive numbers"),
+    (["bench", "arm-barrier", "--rollouts", "0"], "--rollouts must be a positive number, got 0"),
+    (["bench", "speed", "--device", "tpu"], "--device 'tpu' is not a torch device"),
+    (["bench", "speed", "--dims", "-2"], "--dims must be comma-separated positive integers, got '-2'"),
+    (["bench", "speed", "--threads", "-1"], "--threads and --obstacles must be >= 0"),
+    (["bench", "sdf", "--samples", "0"], "--samples must be a positive number, got 0"),
+    (["plot", "shaping", "--resolution", "1"], "--resolution must be >= 2"),
+    (["bench", "lasa", "--gain", "nan", "--quick"], "SFPConfig.gain must be >= 0, got nan"),
+    (["bench", "lasa", "--shapes", ",", "--quick"], "unknown LASA shape ','"),
+    (["bench", "lasa", "--methods", ",", "--quick"], "no method named in ','"),
+    (["bench", "lasa-sweep", "--methods", "none", "--quick"], "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
+    (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),
+    (["bench", "lasa", "--cache", sys.executable, "--quick"], "is a file; give a folder"),
+    (["demo", "--quick", "--out", sys.executable], "File exists"),  # an OSError from the user's path: one line too
 ])
 def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -72,3 +87,37 @@ def test_report_source_digest_names_the_code_outside_a_checkout(tmp_path):
     with open(copy / "casf" / "handler.py", "a") as f:
         f.write("\n# an edit\n")
     assert digest_of_copy()["sha256"] != copied["sha256"]
+
+
+def test_bad_input_files_are_clear_errors(tmp_path):
+    """A LASA scenario in 3-D or with a miscased shape, a file no point-cloud or mesh reader takes: ValueErrors naming the file."""
+    from casf.bench.lasa import load_scenario
+    from casf.bench.sdf import fit_source
+    from casf.fields.sdf_fit import SDFFitConfig
+
+    spec = {"type": "sphere", "center": [0.0, 0.0, 0.0], "radius": 0.2}
+    (tmp_path / "3d.json").write_text(json.dumps({"Sshape": [spec]}))
+    (tmp_path / "case.json").write_text(json.dumps({"sshape": [{**spec, "center": [0.0, 0.0]}]}))
+    with pytest.raises(ValueError, match=r"Sshape\[0\] is 3-D; LASA obstacles are 2-D"):
+        load_scenario(tmp_path / "3d.json")
+    with pytest.raises(ValueError, match="unknown LASA shape 'sshape'"):
+        load_scenario(tmp_path / "case.json")
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "mesh.json").write_text("{}")
+    for name, message in (("empty.npz", "not a point cloud .npz"), ("mesh.json", "not a mesh trimesh can read")):
+        with pytest.raises(ValueError, match=message):
+            fit_source(str(tmp_path / name), SDFFitConfig(steps=1), 10, False)
+
+
+@pytest.mark.parametrize("text, message", [
+    ('{"obstacles": [], "features": 5}', '"features" must be a list of numbers, got 5'),
+    ('{"obstacles": [], "features": ["a"]}', '"features" must be a list of numbers'),
+    ("", "cannot read scene s.json"),
+])
+def test_a_bad_run_scene_is_one_line_before_the_policy_loads(text, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("s.json").write_text(text)
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--policy", "no-such-policy", "--sim", "--scene", "s.json"])  # the scene is read first
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and message in err[0], err

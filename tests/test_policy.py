@@ -398,3 +398,13 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
 
     saved = np.load(tmp_path / "t.npz")
     assert {"Sshape/ground_truth", "Sshape/none", "Sshape/casf-barrier"} <= set(saved.files)
+
+
+@pytest.mark.parametrize("budget", [0.0, -1.0, float("nan")])
+def test_a_time_budget_must_be_positive_seconds(budget):
+    config = tiny_config(steps=2)
+    obs, actions = line_demos()
+    policy = StreamingFlowPolicy(config)
+    policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
+    with pytest.raises(ValueError, match="time_budget must be a positive number of seconds"):
+        train_policy(policy, make_windows(obs, actions, 2, 6), progress=False, time_budget=budget)

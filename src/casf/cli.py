@@ -15,17 +15,41 @@ from casf.cli_arm import add_arm_commands
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
-def _ints(text: str) -> list[int]:
-    return [int(t) for t in text.split(",") if t]
+def _ints(text: str, option: str) -> list[int]:
+    """Positive integers from "a,b" (a batch size, a dimension, a count); anything else names the option."""
+    try:
+        values = [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        values = []
+    if not values or min(values) < 1:
+        raise ValueError(f"{option} must be comma-separated positive integers, got {text!r}")
+    return values
 
 
-def _floats(text: str) -> list[float]:
-    return [float(t) for t in text.split(",") if t]
+def _floats(text: str, option: str) -> list[float]:
+    """Positive finite numbers from "a,b"; anything else names the option."""
+    try:
+        values = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        values = []
+    if not values or not all(0.0 < v < float("inf") for v in values):
+        raise ValueError(f"{option} must be comma-separated positive numbers, got {text!r}")
+    return values
+
+
+def _positive(args, *names: str) -> None:
+    """Each named option (when given) must be a positive number: counts, steps, resolutions, time steps."""
+    for name in names:
+        value = getattr(args, name)
+        if value is not None and not 0 < value < float("inf"):
+            raise ValueError(f"--{name.replace('_', '-')} must be a positive number, got {value}")
 
 
 def cmd_plot_shaping(args) -> None:
     from casf.plots.shaping_figure import plot_shaping
 
+    if args.resolution < 2:
+        raise ValueError(f"--resolution must be >= 2 grid points per axis, got {args.resolution}")
     print(f"wrote {plot_shaping(args.out, resolution=args.resolution)}")
 
 
@@ -40,19 +64,29 @@ def cmd_bench_speed(args) -> None:
     from casf.bench.speed import format_arm_table, format_table, run_arm_speed, run_speed
 
     torch.manual_seed(args.seed)
+    _positive(args, "min_time")
+    if args.threads < 0 or args.obstacles < 0:
+        raise ValueError(f"--threads and --obstacles must be >= 0, got {args.threads} and {args.obstacles}")
     if args.threads:
         torch.set_num_threads(args.threads)
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as err:
+        raise ValueError(f"--device {args.device!r} is not a torch device: {err}") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ValueError(f"--device must be cpu or cuda[:N], got {args.device!r}")
     if args.device.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but torch.cuda.is_available() is False")
     progress = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
     rows = [] if args.arm_only else run_speed(
-        dims=_ints(args.dims), constraints=_ints(args.constraints), batches=_ints(args.batches), device=args.device,
+        dims=_ints(args.dims, "--dims"), constraints=_ints(args.constraints, "--constraints"), batches=_ints(args.batches, "--batches"),
+        device=args.device,
         dtype=DTYPES[args.dtype], compile=args.compile, min_time=args.min_time, seed=args.seed, progress=progress,
     )
     if rows:
         print(format_table(rows))
     if args.robots:
-        arm = run_arm_speed(robots=args.robots.split(","), obstacles=args.obstacles, batches=_ints(args.arm_batches),
+        arm = run_arm_speed(robots=args.robots.split(","), obstacles=args.obstacles, batches=_ints(args.arm_batches, "--arm-batches"),
                             dtype=DTYPES[args.dtype], min_time=args.min_time, seed=args.seed, progress=progress)
         print(format_arm_table(arm))
         rows += arm
@@ -65,7 +99,8 @@ def cmd_bench_barrier(args) -> None:
     from casf.bench.report import write_report
 
     scenes = args.scenes.split(",") if args.scenes else None
-    rows = run_barrier(scenes=scenes, rollouts=args.rollouts, steps=args.steps, cap=args.cap, speeds=_floats(args.speeds),
+    _positive(args, "rollouts", "steps", "cap")
+    rows = run_barrier(scenes=scenes, rollouts=args.rollouts, steps=args.steps, cap=args.cap, speeds=_floats(args.speeds, "--speeds"),
                        alpha=args.alpha, kappa=args.kappa, seed=args.seed,
                        progress=None if args.no_progress else (lambda row: print(row, file=sys.stderr, flush=True)))
     print(format_table(rows))
@@ -81,6 +116,7 @@ def cmd_bench_arm_barrier(args) -> None:
     unknown = [m for m in methods if m not in BARRIER_METHODS]
     if unknown:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(BARRIER_METHODS)}")
+    _positive(args, "rollouts", "steps", "dt")
     rows = run_arm_barrier(args.robot, methods, rollouts=args.rollouts, steps=args.steps, dt=args.dt, seed=args.seed,
                            progress=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
     print("| method | rollouts | collision rate | max penetration (mm) | min clearance (mm) | joint-limit crossings | mean h / dt |")
@@ -207,7 +243,7 @@ def _lasa_shapes(text: str | None, default: list[str]) -> list[str]:
     if not text:
         return default
     names = list(SHAPES) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in SHAPES]
+    unknown = [n for n in names if n not in SHAPES] or ([] if names else [text])
     if unknown:
         raise ValueError(f"unknown LASA shape {unknown[0]!r}; choose from {', '.join(SHAPES)} or 'all'")
     return names
@@ -236,7 +272,10 @@ def cmd_bench_lasa_sweep(args) -> None:
 
     protocol, config, cache = _lasa_setup(args)
     shapes = _lasa_shapes(args.shapes, list(PAPER_SHAPES))
-    methods = parse_methods(args.methods or "cbf,casf,casf-barrier,casf-directional")
+    swept = ("cbf", "casf", "casf-barrier", "casf-directional")
+    methods = parse_methods(args.methods or ",".join(swept))
+    if any(m not in swept for m in methods):
+        raise ValueError(f"lasa-sweep has grids for {', '.join(swept)}; got {', '.join(m for m in methods if m not in swept)}")
     rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
     for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
         print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {'' if row['feasible'] else 'penetrates'} {row['params']}")
@@ -250,6 +289,7 @@ def cmd_bench_lasa_sweep(args) -> None:
 def _sdf_config(args):
     from casf.fields.sdf_fit import SDFFitConfig
 
+    _positive(args, "samples")
     return SDFFitConfig(hidden=args.hidden, depth=args.depth, fourier=args.fourier, steps=args.steps, unsigned=args.unsigned,
                         lambda_eik=args.lambda_eik, seed=args.seed)
 
@@ -476,7 +516,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Run a command. A user's mistake (a ValueError from checked input, a missing file) prints
+    """Run a command. A user's mistake (a ValueError from checked input, a missing file or host) prints
     ``casf: error: ...`` and exits 2, as argparse does for bad options; anything else is a bug and
     keeps its traceback."""
     parser = build_parser()
@@ -484,9 +524,18 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.command_line = shlex.join(["casf", *argv])
     try:
+        _check_outputs(args)
         args.func(args)
-    except (ValueError, FileNotFoundError) as err:
+    except (ValueError, OSError) as err:  # OSError: a path or a host the user gave (missing, a directory, unreachable)
         parser.exit(2, f"casf: error: {err}\n")
+
+
+def _check_outputs(args) -> None:
+    """Before any work: output files must not be directories, output folders must not be files."""
+    for name, folder in (("json", False), ("trajectories", False), ("plots", True), ("cache", True)):
+        value = getattr(args, name, None)
+        if value and Path(value).exists() and Path(value).is_dir() != folder:
+            raise ValueError(f"--{name} {value!r} is {'a file' if folder else 'a directory'}; give {'a folder' if folder else 'a file'}")
 
 
 if __name__ == "__main__":

@@ -124,15 +124,21 @@ def cmd_run(args) -> None:
     if bool(args.host) == bool(args.sim):
         raise ValueError("give exactly one of --host IP (a real arm) and --sim (MuJoCo behind the same interface)")
     budget = _budget(args.budget_ms)
-    policy = load_arm_policy(args.policy, args.robot, task).double()
-    policy.substep_budget = budget
-    scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}
+    try:
+        scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"cannot read scene {args.scene}: {err}") from None
     if args.scene and not isinstance(scene, dict):
         raise ValueError(f"{args.scene}: a scene is {{\"obstacles\": [...], \"features\": [...]}}")
     obstacles = load_obstacles(scene) if scene.get("obstacles") else []
     progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     features = scene.get("features")
+    if features is not None and not (isinstance(features, list)
+                                     and all(isinstance(f, (int, float)) and not isinstance(f, bool) for f in features)):
+        raise ValueError(f"{args.scene}: \"features\" must be a list of numbers, got {features!r}")
     observe_features = (lambda: list(features)) if features is not None else progress.features
+    policy = load_arm_policy(args.policy, args.robot, task).double()  # after the cheap checks of the scene
+    policy.substep_budget = budget
     handler = arm_handler(args.method, obstacles, robot, task, args.margin, _track(args.track))
     dt = 0.05  # the policies' control period
     if args.sim:

@@ -72,4 +72,6 @@ def parse_methods(text: str | Sequence[str] | None) -> list[str]:
     for n in names:
         if n not in METHODS:
             raise ValueError(f"unknown method {n!r}; choose from {', '.join(METHODS)}")
+    if not names:
+        raise ValueError(f"no method named in {text!r}; choose from {', '.join(METHODS)}")
     return names

@@ -212,6 +212,11 @@ def load_demos(path: str | Path) -> ArmDemos:
     if not (Path(path) if Path(path).suffix == ".safetensors" else Path(f"{path}.safetensors")).is_file():  # as load_checkpoint reads it
         raise FileNotFoundError(f"demonstrations not found: {path} (make them with `casf gen-demos`)")
     tensors, meta = load_checkpoint(path, DEMOS_KIND)
+    missing = [k for k in ("robot", "task", "dt", "seeds", "attempts") if k not in meta]
+    if missing:
+        raise ValueError(f"{path}: the demonstrations' JSON lacks {', '.join(missing)}")
+    if not float(meta["dt"]) > 0:
+        raise ValueError(f"{path}: the demonstrations' dt must be > 0, got {meta['dt']}")
     ends = tensors["episode_ends"].numpy()
     starts = np.concatenate([[0], ends[:-1]])
     obs, tgt = tensors["observations"].numpy(), tensors["targets"].numpy()

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from casf.data import make_windows
-from casf.data.lasa import LasaShape, detour_copies, load_lasa, position_velocity, start_offset_copies
+from casf.data.lasa import SHAPES, LasaShape, detour_copies, load_lasa, position_velocity, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -213,9 +213,14 @@ def load_scenario(path: str | Path) -> dict[str, list[dict]]:
         raise ValueError(f"cannot read scenario {path}: {err}") from err
     if not isinstance(scenario, dict) or not all(isinstance(v, list) for v in scenario.values()):
         raise ValueError(f"{path}: a scenario maps shape names to lists of field specs")
+    unknown = [shape for shape in scenario if shape not in SHAPES]
+    if unknown:
+        raise ValueError(f"{path}: unknown LASA shape {unknown[0]!r} (names are case-sensitive, e.g. 'Sshape')")
     for shape, specs in scenario.items():
         for i, spec in enumerate(specs):
-            field_from_spec(spec, f"{path}: {shape}[{i}]")
+            field = field_from_spec(spec, f"{path}: {shape}[{i}]")
+            if field.dim != 2:
+                raise ValueError(f"{path}: {shape}[{i}] is {field.dim}-D; LASA obstacles are 2-D")
     return scenario
 
 

@@ -33,13 +33,19 @@ def load_source(source: str, n: int, seed: int, unsigned: bool = False) -> tuple
     if not path.is_file():
         raise ValueError(f"{source}: no such file (or use scene:<{'|'.join(SCENES)}>)")
     if path.suffix == ".npz":
-        data = np.load(path)
+        try:
+            data = np.load(path)  # (no pickle: allow_pickle stays False)
+        except (OSError, ValueError, EOFError) as err:
+            raise ValueError(f"{path}: not a point cloud .npz ({err})") from None
         if "points" not in data or "normals" not in data:
             raise ValueError(f"{path}: a point cloud .npz needs arrays 'points' and 'normals', has {list(data.keys())}")
         return samples_from_points(data["points"], data["normals"], n, seed), None, None
     import trimesh
 
-    mesh = trimesh.load(path, force="mesh")
+    try:
+        mesh = trimesh.load(path, force="mesh")
+    except (NotImplementedError, ValueError, KeyError, IndexError) as err:  # an unknown or broken format, as trimesh says it
+        raise ValueError(f"{path}: not a mesh trimesh can read ({type(err).__name__}: {err})") from None
     return samples_from_mesh(mesh, n, seed, unsigned), mesh, None
 
 

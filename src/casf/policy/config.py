@@ -80,7 +80,7 @@ class SFPConfig:
                 f"SFPConfig.action_horizon must be in [1, pred_horizon - 1 = {self.pred_horizon - 1}], got {self.action_horizon}"
             )
         for name in ("gain", "weight_decay", "warmup_steps"):
-            if getattr(self, name) < 0:
+            if not getattr(self, name) >= 0:  # (NaN too)
                 raise ValueError(f"SFPConfig.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("sigma0", "lr", "time_scale", "ema_power"):
             if not getattr(self, name) > 0:

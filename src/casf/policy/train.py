@@ -106,6 +106,8 @@ def train_policy(
     """
     cfg = policy.config
     rank, world = _distributed()
+    if time_budget is not None and not 0.0 < time_budget < float("inf"):
+        raise ValueError(f"time_budget must be a positive number of seconds, got {time_budget}")
     if time_budget is not None and world > 1:
         raise ValueError("time_budget is for single-process training (ranks would stop at different steps)")
     device = next(policy.parameters()).device
