@@ -35,7 +35,7 @@ from casf.cli import main
     (["bench", "sdf", "--samples", "0"], "--samples must be a positive number, got 0"),
     (["plot", "shaping", "--resolution", "1"], "--resolution must be >= 2"),
     (["bench", "lasa", "--gain", "nan", "--quick"], "SFPConfig.gain must be >= 0, got nan"),
-    (["bench", "lasa", "--shapes", ",", "--quick"], "unknown LASA shape ','"),
+    (["bench", "lasa", "--shapes", ",", "--quick"], "no LASA shape named in ','"),
     (["bench", "lasa", "--methods", ",", "--quick"], "no method named in ','"),
     (["bench", "lasa-sweep", "--methods", "none", "--quick"], "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
     (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),

@@ -75,13 +75,13 @@ def cmd_bench_speed(args) -> None:
         raise ValueError(f"--device {args.device!r} is not a torch device: {err}") from None
     if device.type not in ("cpu", "cuda"):
         raise ValueError(f"--device must be cpu or cuda[:N], got {args.device!r}")
-    if args.device.startswith("cuda") and not torch.cuda.is_available():
+    if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but torch.cuda.is_available() is False")
     progress = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
     rows = [] if args.arm_only else run_speed(
-        dims=_ints(args.dims, "--dims"), constraints=_ints(args.constraints, "--constraints"), batches=_ints(args.batches, "--batches"),
-        device=args.device,
-        dtype=DTYPES[args.dtype], compile=args.compile, min_time=args.min_time, seed=args.seed, progress=progress,
+        dims=_ints(args.dims, "--dims"), constraints=_ints(args.constraints, "--constraints"),
+        batches=_ints(args.batches, "--batches"), device=args.device, dtype=DTYPES[args.dtype], compile=args.compile,
+        min_time=args.min_time, seed=args.seed, progress=progress,
     )
     if rows:
         print(format_table(rows))
@@ -243,7 +243,9 @@ def _lasa_shapes(text: str | None, default: list[str]) -> list[str]:
     if not text:
         return default
     names = list(SHAPES) if text == "all" else [n.strip() for n in text.split(",") if n.strip()]
-    unknown = [n for n in names if n not in SHAPES] or ([] if names else [text])
+    if not names:
+        raise ValueError(f"no LASA shape named in {text!r}; choose from {', '.join(SHAPES)} or 'all'")
+    unknown = [n for n in names if n not in SHAPES]
     if unknown:
         raise ValueError(f"unknown LASA shape {unknown[0]!r}; choose from {', '.join(SHAPES)} or 'all'")
     return names
