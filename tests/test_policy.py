@@ -408,3 +408,20 @@ def test_a_time_budget_must_be_positive_seconds(budget):
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
     with pytest.raises(ValueError, match="time_budget must be a positive number of seconds"):
         train_policy(policy, make_windows(obs, actions, 2, 6), progress=False, time_budget=budget)
+
+
+def test_resume_refuses_another_runs_state(tmp_path):
+    """A train_state of another task or config is refused; the same run may be extended (more steps)."""
+    obs, actions = line_demos()
+
+    def train(config, notes, resume):
+        policy = StreamingFlowPolicy(config)
+        policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
+        return train_policy(policy, make_windows(obs, actions, 2, 6), tmp_path, resume=resume, progress=False, notes=notes)
+
+    train(tiny_config(steps=4), {"robot": "ur5e", "task": "saw"}, False)
+    with pytest.raises(ValueError, match="written by another run \\(task: 'saw', not 'hammer'\\)"):
+        train(tiny_config(steps=8), {"robot": "ur5e", "task": "hammer"}, True)
+    with pytest.raises(ValueError, match="written with another config \\(lr: 0.003, not 0.001\\)"):
+        train(tiny_config(steps=8, lr=1e-3), {"robot": "ur5e", "task": "saw"}, True)
+    assert train(tiny_config(steps=8), {"robot": "ur5e", "task": "saw"}, True).steps == 8  # extended

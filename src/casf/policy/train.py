@@ -9,6 +9,7 @@ checkpoint continues exactly as the uninterrupted run would have.
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 import time
@@ -124,6 +125,7 @@ def train_policy(
     state_path = out / "train_state.safetensors" if out is not None else None
     if resume and state_path is not None and state_path.is_file():
         tensors, meta = load_checkpoint(state_path, TRAIN_STATE_KIND)
+        _check_same_run(meta, notes, cfg, state_path)
         load_state_into(policy, {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, state_path)
         load_state_into(ema, {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}, state_path)
         _restore_optimizer(opt, tensors, meta["param_groups"])
@@ -168,5 +170,22 @@ def _save(out: Path, policy, ema, opt, step: int, losses: list[float], notes: di
     optim_tensors, groups = _optimizer_tensors(opt)
     tensors = {**{f"model.{k}": v for k, v in policy.state_dict().items()},
                **{f"ema.{k}": v for k, v in ema.state_dict().items()}, **optim_tensors}
-    save_checkpoint(out / "train_state.safetensors", tensors, {"step": step, "losses": losses, "param_groups": groups},
+    save_checkpoint(out / "train_state.safetensors", tensors, {"step": step, "losses": losses, "param_groups": groups,
+                                                               "notes": notes or {}, "config": policy.config.to_dict()},
                     TRAIN_STATE_KIND)
+
+
+def _check_same_run(meta: dict, notes: dict | None, config, path: Path) -> None:
+    """A resumed run must be the one the state was written by: the same notes (robot, task, ...) and the same
+    config but for ``steps`` (a run may be extended). States written before these were recorded pass."""
+    theirs, ours = meta.get("notes", {}), notes or {}
+    differ = sorted(k for k in set(theirs) & set(ours) if theirs[k] != ours[k])
+    if differ:
+        raise ValueError(f"{path} was written by another run ({', '.join(f'{k}: {theirs[k]!r}, not {ours[k]!r}' for k in differ)}); "
+                         "give a fresh --out or drop --resume")
+    saved = {k: v for k, v in meta.get("config", {}).items() if k != "steps"}
+    now = {k: v for k, v in json.loads(json.dumps(config.to_dict())).items() if k != "steps"}  # as JSON stored it
+    differ = sorted(k for k in set(saved) & set(now) if saved[k] != now[k])
+    if differ:
+        raise ValueError(f"{path} was written with another config ({', '.join(f'{k}: {saved[k]!r}, not {now[k]!r}' for k in differ)}); "
+                         "give a fresh --out or drop --resume")
