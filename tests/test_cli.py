@@ -33,6 +33,7 @@ from casf.cli import main
     (["bench", "speed", "--dims", "-2"], "--dims must be comma-separated positive integers, got '-2'"),
     (["bench", "speed", "--threads", "-1"], "--threads and --obstacles must be >= 0"),
     (["bench", "sdf", "--samples", "0"], "--samples must be a positive number, got 0"),
+    (["bench", "sdf", "--lambda-eik", "nan"], "non-negative loss weights"),
     (["plot", "shaping", "--resolution", "1"], "--resolution must be >= 2"),
     (["bench", "lasa", "--gain", "nan", "--quick"], "SFPConfig.gain must be >= 0, got nan"),
     (["bench", "lasa", "--shapes", ",", "--quick"], "no LASA shape named in ','"),

@@ -74,6 +74,17 @@ def test_training_resumes_and_respects_a_time_budget(tiny_policy, tmp_path):
         load_pusht_policy(tmp_path / "nothing")
 
 
+def test_the_command_line_checks_the_policy_kind_and_the_protocol(tiny_policy, capsys):
+    from casf.cli import main
+
+    for argv, message in (([f"--policy={tiny_policy[1]}", "--obs", "image"], "is a state policy, not image"),
+                          (["--policy=p", "--protocol", "sfp", "--scenario", "circle"], "--protocol sfp runs the bare policy")):
+        with pytest.raises(SystemExit) as exit_info:
+            main(["bench", "pusht", *argv, "--episodes", "1"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_info.value.code == 2 and len(err) == 1 and message in err[0], err
+
+
 def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(tiny_policy):
     from casf.bench.pusht import PushTProtocol, paired_comparisons, pusht_handler, run_pusht
     from casf.envs.pusht import default_scenario, pixel_fields

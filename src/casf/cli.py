@@ -164,18 +164,23 @@ def cmd_bench_pusht(args) -> None:
     from casf.methods import parse_methods
 
     protocol = pusht_protocol(args.protocol, args.episodes, args.first_seed)  # a bad count fails before anything loads
+    if args.protocol == "sfp" and (args.scenario or args.methods):
+        raise ValueError("--protocol sfp runs the bare policy without obstacles: drop --scenario and --methods")
     policy = load_pusht_policy(args.policy)
+    obs = "image" if policy.config.encoder == "image" else "state"
+    if args.obs not in (None, obs):
+        raise ValueError(f"{args.policy} is a {obs} policy, not {args.obs}")
     data = load_pusht(_pusht_data(args))
     threshold = float(demo_final_coverage(data).min())
     print(f"success threshold: final coverage > {threshold:.4f} (the lowest final coverage of the {len(data)} demonstrations)")
     if args.protocol == "sfp":
         scenario, name, methods = Scenario(), "none (SFP protocol)", ["none"]
     else:
-        name = args.scenario
+        name = args.scenario or "prototype"
         scenario = default_scenario(name) if not name.endswith(".json") else load_scenario(name)
         methods = parse_methods(args.methods)
         print(f"scenario {name}: {crossing_fraction(scenario, [s[:, :2] for s in data.states]):.3f} of the demonstrations cross it")
-    rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=args.obs, margin_px=args.margin,
+    rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=obs, margin_px=args.margin,
                                log=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_table(rows))
     paired = paired_comparisons(rows)
@@ -478,7 +483,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_pusht.set_defaults(func=cmd_train_pusht)
 
     pusht = bench.add_parser("pusht", help="PushT with obstacles / bounds: every method, the paper's Table I")
-    pusht.add_argument("--obs", choices=("state", "image"), default="state", help="for the JSON rows (the policy decides)")
+    pusht.add_argument("--obs", choices=("state", "image"), help="checked against the policy (default: the policy's own)")
     pusht.add_argument("--policy", required=True, help="a trained policy (folder or .safetensors)")
     pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR): the success threshold")
     pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
@@ -488,7 +493,7 @@ def build_parser() -> argparse.ArgumentParser:
     pusht.add_argument("--margin", type=float, default=0.0,
                        help="extra clearance (px) of the shaped commands, for the agent's PD lag behind them")
     pusht.add_argument("--methods", help="comma-separated (default: all)")
-    pusht.add_argument("--scenario", default="prototype", help="prototype, circle, box, bounds, circle_bounds, or a JSON file")
+    pusht.add_argument("--scenario", help="prototype (default), circle, box, bounds, circle_bounds, or a JSON file")
     pusht.add_argument("--json")
     pusht.add_argument("--plots", help="folder for the rollout figure (and GIFs with --video)")
     pusht.add_argument("--video", action="store_true", help="a GIF of the first episode per method")

@@ -151,7 +151,7 @@ class SDFFitConfig:
         for name in ("hidden", "depth", "steps", "batch_size", "eval_every", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SDFFitConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not self.lr > 0 or self.lambda_mse < 0 or self.lambda_eik < 0:
+        if not (self.lr > 0 and self.lambda_mse >= 0 and self.lambda_eik >= 0):  # (NaN fails too)
             raise ValueError("SDFFitConfig needs lr > 0 and non-negative loss weights")
 
 
