@@ -203,8 +203,9 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
         against = rows[0] if p["against"] == "reference" else next(r for r in rows[1:] if r["method"] == p["against"])
         assert p["collision_difference"] == rows[2]["collision_rate"] - against["collision_rate"]
     assert rows[2]["params"]["track"] == 1.0  # the Panda hammer's hand tracking (casf.arm.handlers.TRACK)
-    save_trajectories(tmp_path / "t.npz", panda, "hammer", "body", runs)
-    data = np.load(tmp_path / "t.npz")
+    written = save_trajectories(tmp_path / "sub" / "t", panda, "hammer", "body", runs)  # no suffix, no folder yet
+    assert written == tmp_path / "sub" / "t.npz"  # the file numpy writes, as the CLI reports it
+    data = np.load(written)
     assert data["casf-barrier/q"].shape[0] == 1 and data["casf-barrier/q"].shape[2] == 7
     assert str(data["robot"]) == "panda" and json.loads(str(data["obstacles"]))[0][0]["type"] == "sphere"
 

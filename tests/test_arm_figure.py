@@ -52,7 +52,8 @@ def test_ee_figure_skips_nan_tails(tmp_path):
     shaped[30:] = np.nan  # the episode ended early
     paths = {"none": line, "casf": shaped, "cbf": np.where(t < 0.5, line * 0.95, np.nan)}
     table = {"type": "box", "center": [0.5, 0.0, -0.02], "half_extents": [0.4, 0.6, 0.02], "color": "tan"}
-    out = plot_ee_trajectories(paths, SHAPES, tmp_path / "sub" / "ee.png", title="test", extra_geoms=[table])
+    out = plot_ee_trajectories(paths, SHAPES, tmp_path / "sub" / "ee", title="test", extra_geoms=[table])
+    assert out == tmp_path / "sub" / "ee.png" and out.is_file()  # no suffix: PNG, and the path says so
     image = iio.imread(out)
     assert image.shape[:2] == (840, 2400)  # 16 x 5.6 inches at 150 dpi
     assert image[..., :3].std() > 20

@@ -102,8 +102,7 @@ def cmd_bench_arm(args) -> None:
     if args.json:
         print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task='arm', seeds=runs.seeds, paired=paired)}")
     if args.trajectories:
-        save_trajectories(args.trajectories, robot, task, args.scenario, runs)
-        print(f"wrote {args.trajectories}")
+        print(f"wrote {save_trajectories(args.trajectories, robot, task, args.scenario, runs)}")
     if args.plots or args.video:
         from casf.plots.arm_rollouts import plot_arm_rollouts
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -26,6 +27,7 @@ from casf.arm.handlers import arm_handler, method_params
 from casf.arm.scenarios import place_obstacles
 from casf.arm.tasks import expert_path, sample_task
 from casf.bench.lasa import clearance_function
+from casf.bench.report import npz_path
 from casf.eval import stats
 from casf.eval.metrics import masked_frechet
 from casf.methods import ROBOT_METHODS
@@ -225,7 +227,7 @@ def format_table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def save_trajectories(path, robot: Robot, task: str, scenario: str, runs: ArmEpisodes) -> None:
+def save_trajectories(path, robot: Robot, task: str, scenario: str, runs: ArmEpisodes) -> Path:
     """``"<method>/q"`` (episodes, T, Q), NaN after an episode ends; also the reference, seeds and obstacles (JSON)."""
     import json
 
@@ -238,5 +240,7 @@ def save_trajectories(path, robot: Robot, task: str, scenario: str, runs: ArmEpi
 
     arrays = {f"{m}/q": padded(rs) for m, rs in runs.results.items()}
     arrays["reference/q"] = padded(runs.reference)
+    path = npz_path(path)
     np.savez_compressed(path, **arrays, robot=robot.name, task=task, scenario=scenario, seeds=np.array(runs.seeds),
                         obstacles=json.dumps(runs.obstacles))
+    return path

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from casf.bench.report import npz_path
 from casf.data import make_windows
 from casf.data.lasa import SHAPES, LasaShape, detour_copies, load_lasa, position_velocity, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
@@ -404,8 +405,7 @@ def save_trajectories(path: str | Path, runs: Sequence[ShapeRun]) -> Path:
         arrays[f"{run.shape.name}/obstacles"] = np.array(json.dumps(run.specs))
         for method, path_ in run.paths.items():
             arrays[f"{run.shape.name}/{method}"] = path_
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    path = npz_path(path)
     np.savez_compressed(path, **arrays)
     return path
 

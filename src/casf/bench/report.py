@@ -74,3 +74,11 @@ def write_report(path: str | Path, rows: list[dict], *, command: str, seed: int,
               "environment": environment(device), **extra, "rows": rows}
     path.write_text(json.dumps(report, indent=2))
     return path
+
+
+def npz_path(path: str | Path) -> Path:
+    """Where ``np.savez*(path)`` writes (it appends ``.npz`` when missing), its folder created: the path to report."""
+    path = Path(path)
+    path = path if path.suffix == ".npz" else path.with_name(path.name + ".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path

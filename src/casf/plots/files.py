@@ -6,10 +6,10 @@ from pathlib import Path
 
 
 def save_figure(fig, out: str | Path, dpi: int) -> Path:
-    """Save a matplotlib figure to ``out`` (its folder created), close it, return the path."""
+    """Save a matplotlib figure to ``out`` (its folder created; PNG where ``out`` has no suffix), close it, return the path."""
     import matplotlib.pyplot as plt
 
-    out = Path(out)
+    out = Path(out) if Path(out).suffix else Path(out).with_name(Path(out).name + ".png")
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
