@@ -251,3 +251,9 @@ def test_casf_run_streams_to_the_simulated_arm_through_the_rtde_interface(tiny_p
     main(["run", "--robot", "panda", "--task", "hammer", "--policy", str(tiny_policy[0]), "--sim", "--steps", "10"])
     out = capsys.readouterr().out
     assert "finished: 10 steps at 20 Hz" in out and "MuJoCo clearance" in out
+    engulf = tiny_policy[0].parent / "engulf.json"  # a sphere round the whole arm: refused before any command
+    engulf.write_text(json.dumps({"obstacles": [{"type": "sphere", "center": [0.0, 0.0, 0.5], "radius": 0.6}]}))
+    with pytest.raises(SystemExit) as stop:
+        main(["run", "--robot", "panda", "--task", "hammer", "--policy", str(tiny_policy[0]), "--sim", "--scene", str(engulf)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "the arm starts inside an obstacle of the scene" in err and err.count("\n") == 1, err

@@ -117,7 +117,7 @@ def cmd_run(args) -> None:
     from casf.arm.sim import ArmSim
     from casf.arm.tasks import TaskProgress, sample_task
     from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
-    from casf.robots.scene import load_obstacles
+    from casf.robots.scene import MujocoScene, load_obstacles
 
     robot, task = _robot(args.robot), _task(args.task)
     if bool(args.host) == bool(args.sim):
@@ -146,6 +146,12 @@ def cmd_run(args) -> None:
         control = receive = SimRTDE(sim)
     else:
         control, receive = connect_ur(args.host)
+    if obstacles:  # the scene at the measured joints, by MuJoCo: never start from inside an obstacle
+        start = float((sim.scene if args.sim else MujocoScene(robot, obstacles)).clearance(np.asarray(receive.getActualQ()))[0])
+        if start < 0.0:
+            control.stopScript()
+            raise ValueError(f"the arm starts inside an obstacle of the scene (MuJoCo: {1000 * start:.1f} mm at the measured "
+                             "joints); not starting — move it clear or fix the scene")
     settings = ServoSettings(rate_hz=1.0 / dt, max_steps=args.steps, velocity_limits=VELOCITY_LIMITS[args.robot])
 
     def observe(q):
