@@ -15,6 +15,7 @@ from casf.cli import main
 @pytest.mark.parametrize("argv, message", [
     (["bench", "barrier", "--scenes", "nope"], "unknown barrier scene 'nope'"),
     (["bench", "sdf", "--scenes", "nope"], "unknown SDF scene 'nope'; choose from sphere, vase, box, torus, link, u-shape"),
+    (["bench", "sdf", "--scenes", "sphere,nope", "--steps", "1000000"], "unknown SDF scene 'nope'"),  # before the sphere's fit
     (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "Nope"),
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),

@@ -311,6 +311,7 @@ def cmd_fit_sdf(args) -> None:
     print(f"wrote {field.save(args.out, notes=metrics)}")
     print(json.dumps(metrics, indent=2))
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(metrics, indent=2))
     if args.plot:
         print(f"wrote {plot_sdf(field, args.plot, data.lo.numpy(), data.hi.numpy(), mesh, exact, title=args.source)}")
@@ -318,11 +319,12 @@ def cmd_fit_sdf(args) -> None:
 
 def cmd_bench_sdf(args) -> None:
     from casf.bench.report import write_report
-    from casf.bench.sdf import fit_source, shaping_comparison
+    from casf.bench.sdf import check_scene, fit_source, shaping_comparison
     from casf.plots.sdf_figure import plot_sdf
 
+    scenes = [check_scene(scene) for scene in args.scenes.split(",")]  # every name before the first fit
     rows = []
-    for scene in args.scenes.split(","):
+    for scene in scenes:
         field, metrics, mesh, exact, data = fit_source(f"scene:{scene}", _sdf_config(args), args.samples, not args.no_progress)
         if scene == "u-shape":
             metrics.update(shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"]))

@@ -16,12 +16,17 @@ from casf.fields.sdf_fit import SDFFitConfig, SDFSamples, fit_sdf, samples_from_
 from casf.shaping import CASF
 
 
+def check_scene(name: str) -> str:
+    """``name`` if it is one of the SDF scenes, else a ValueError listing them."""
+    if name not in SCENES:
+        raise ValueError(f"unknown SDF scene {name!r}; choose from {', '.join(SCENES)}")
+    return name
+
+
 def load_source(source: str, n: int, seed: int, unsigned: bool = False) -> tuple[SDFSamples, object, DistanceField | None]:
     """(samples, mesh or None, exact field or None) for "scene:<name>", a point cloud .npz (points, normals) or a mesh file."""
     if source.startswith("scene:"):
-        name = source[6:]
-        if name not in SCENES:
-            raise ValueError(f"unknown SDF scene {name!r}; choose from {', '.join(SCENES)}")
+        name = check_scene(source[6:])
         if name in FIELD_SCENES or name == "sphere":
             exact = u_shape() if name == "u-shape" else Sphere([0.0, 0.0, 0.0], 0.4)
             box = 0.6 if name == "u-shape" else 0.5
