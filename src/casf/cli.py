@@ -153,6 +153,7 @@ def cmd_bench_pusht(args) -> None:
         demo_final_coverage,
         format_table,
         load_pusht_policy,
+        observation_kind,
         paired_comparisons,
         pusht_protocol,
         run_pusht,
@@ -167,7 +168,7 @@ def cmd_bench_pusht(args) -> None:
     if args.protocol == "sfp" and (args.scenario or args.methods):
         raise ValueError("--protocol sfp runs the bare policy without obstacles: drop --scenario and --methods")
     policy = load_pusht_policy(args.policy)
-    obs = "image" if policy.config.encoder == "image" else "state"
+    obs = observation_kind(policy.config)
     if args.obs not in (None, obs):
         raise ValueError(f"{args.policy} is a {obs} policy, not {args.obs}")
     data = load_pusht(_pusht_data(args))
@@ -272,14 +273,14 @@ def cmd_bench_lasa(args) -> None:
 def cmd_bench_lasa_sweep(args) -> None:
     from dataclasses import asdict
 
-    from casf.bench.lasa_sweep import sweep
+    from casf.bench.lasa_sweep import candidates, sweep
     from casf.bench.report import write_report
     from casf.data.lasa import PAPER_SHAPES
     from casf.methods import parse_methods
 
     protocol, config, cache = _lasa_setup(args)
     shapes = _lasa_shapes(args.shapes, list(PAPER_SHAPES))
-    swept = ("cbf", "casf", "casf-barrier", "casf-directional")
+    swept = tuple(candidates())  # the methods the sweep has grids for
     methods = parse_methods(args.methods or ",".join(swept))
     if any(m not in swept for m in methods):
         raise ValueError(f"lasa-sweep has grids for {', '.join(swept)}; got {', '.join(m for m in methods if m not in swept)}")

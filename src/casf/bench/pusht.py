@@ -153,10 +153,15 @@ def pusht_windows(data: PushTData, obs_horizon: int, pred_horizon: int, obs: str
     return out
 
 
+def observation_kind(config: SFPConfig) -> str:
+    """What a PushT policy of this config observes: "image" (the CNN encoder) or "state"."""
+    return "image" if config.encoder == "image" else "state"
+
+
 def train_pusht(data_path: str | Path, out: str | Path, config: SFPConfig, *, resume: bool = False, progress: bool = True,
                 time_budget: float | None = None, save_every: int = 1000) -> StreamingFlowPolicy:
     """Train (or continue) an SFP-state or SFP-image on the demonstrations; checkpoints in ``out`` (resumable)."""
-    obs = "image" if config.encoder == "image" else "state"
+    obs = observation_kind(config)
     data = load_pusht(data_path, images=obs == "image")
     windows = pusht_windows(data, config.obs_horizon, config.pred_horizon, obs)
     torch.manual_seed(config.seed)
