@@ -229,7 +229,7 @@ def test_arm_commands_report_user_errors_in_one_line(tiny_policy, tmp_path, caps
         (["gen-demos", "--task", "juggle"], "unknown task 'juggle'"),
         (["gen-demos", "--robot", "kuka"], "unknown robot 'kuka'"),
         (["gen-demos", "--task", "hammer", "--perturbed", "-1"], "--perturbed must be >= 0"),
-        (["gen-demos", "--task", "hammer", "--posture-noise", "-1"], "--posture-noise must be >= 0"),
+        (["gen-demos", "--task", "hammer", "--posture-noise", "-1"], "--posture-noise must be a finite number >= 0, got -1.0"),
         (["train", "arm", "--robot", "ur5e", "--task", "hammer", "--demos", str(demos), "--out", str(tmp_path / "x")],
          "holds panda/hammer demonstrations"),
         (["train", "arm", "--task", "hammer", "--demos", str(tmp_path / "none"), "--out", str(tmp_path / "x")],

@@ -88,7 +88,7 @@ def test_unknown_solver_and_bad_parameters():
         CBFQP(Sphere([0.0, 0.0], 0.5), solver="nonexistent")
     with pytest.raises(ValueError, match="gamma must be > 0"):
         CBFQP(Sphere([0.0, 0.0], 0.5), gamma=0.0)
-    with pytest.raises(ValueError, match="margin must be >= 0"):
+    with pytest.raises(ValueError, match="margin must be a finite number >= 0"):
         HardProjection(Sphere([0.0, 0.0], 0.5), margin=-1.0)
 
 

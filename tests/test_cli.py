@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,11 @@ from casf.cli import main
     (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),
     (["bench", "lasa", "--cache", sys.executable, "--quick"], "is a file; give a folder"),
     (["demo", "--quick", "--out", sys.executable], "File exists"),  # an OSError from the user's path: one line too
+    (["bench", "lasa", "--train-steps", "0", "--quick"], "--train-steps must be a positive number, got 0"),
+    (["bench", "barrier", "--seed", "-1"], "--seed must be a non-negative integer below 2**63, got -1"),
+    (["bench", "lasa", "--observation", "nope"], "argument --observation: invalid choice: 'nope'"),  # argparse's own: one line
+    (["nosuch"], "invalid choice: 'nosuch'"),
+    (["bench", "lasa", "--gain"], "expected one argument (see 'casf bench lasa --help')"),
 ])
 def test_user_mistakes_are_one_line_errors(argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -123,3 +129,56 @@ def test_a_bad_run_scene_is_one_line_before_the_policy_loads(text, message, caps
         main(["run", "--policy", "no-such-policy", "--sim", "--scene", "s.json"])  # the scene is read first
     err = capsys.readouterr().err.strip().splitlines()
     assert exit_info.value.code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_library_entry_points_check_their_numbers(tmp_path):
+    """The benchmarks, filters and generators called from Python name a bad count or level, as the CLI does."""
+    import torch
+
+    from casf import CASF, CBFQP, HardProjection, Robot, Sphere
+    from casf.arm.demos import generate_demos
+    from casf.bench.arm_barrier import run_arm_barrier
+    from casf.bench.barrier import run_barrier
+    from casf.bench.speed import run_arm_speed, run_speed
+    from casf.envs.pusht import load_scenario
+    from casf.fields.sdf_fit import samples_from_points
+
+    for call, message in (
+        (lambda: run_barrier(rollouts=0), "rollouts must be an integer >= 1, got 0"),
+        (lambda: run_arm_barrier(steps=0), "steps must be an integer >= 1, got 0"),
+        (lambda: run_arm_barrier(dt=float("nan")), "dt must be a finite number > 0, got nan"),
+        (lambda: run_speed(batches=[]), "batches must name at least one size"),
+        (lambda: run_speed(dims=[2, -2]), "dims must be an integer >= 1, got -2"),
+        (lambda: run_arm_speed(batches=[1], obstacles=-1), "obstacles must be an integer >= 0, got -1"),
+        (lambda: CASF(Sphere([0.0, 0.0], 0.2), margin=float("inf")), "margin must be a finite number >= 0, got inf"),
+        (lambda: CBFQP(Sphere([0.0, 0.0], 0.2), margin=-1.0), "margin must be a finite number >= 0, got -1.0"),
+        (lambda: HardProjection(Sphere([0.0, 0.0], 0.2), margin=float("nan")), "margin must be a finite number >= 0, got nan"),
+        (lambda: generate_demos(Robot.load("ur5e"), "hammer", 1, posture_noise=float("inf")), "posture_noise must be a finite number >= 0"),
+        (lambda: samples_from_points(torch.ones(5, 3), torch.ones(5, 3)), "the 5 points coincide"),
+        (lambda: load_scenario({"obstacles": [{"type": "sphere", "center": [100, 100], "radius": "10"}]}), "radius must be a number, got '10'"),
+    ):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            call()
+
+
+def test_a_lasa_start_inside_an_obstacle_is_refused_before_training(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("huge.json").write_text(json.dumps({"Sshape": [{"type": "sphere", "center": [0.0, 0.0], "radius": 100.0}]}))
+    with pytest.raises(SystemExit) as exit_info:
+        main(["bench", "lasa", "--shapes", "Sshape", "--scenario", "huge.json", "--quick", "--no-progress", "--cache", "c"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_info.value.code == 2 and len(err) == 1 and "Sshape: start 0 (" in err[0] and "lies inside its obstacles" in err[0], err
+    assert not Path("c").exists()  # refused before any policy was trained
+
+
+def test_resume_without_a_train_state_says_it_starts_over(tmp_path, capsys):
+    from argparse import Namespace
+
+    from casf.cli_arm import note_resume
+
+    note_resume(Namespace(resume=True, out=str(tmp_path)))
+    assert f"no train state in {tmp_path} to resume: training from step 0" in capsys.readouterr().err
+    (tmp_path / "train_state.safetensors").write_bytes(b"")
+    note_resume(Namespace(resume=True, out=str(tmp_path)))
+    note_resume(Namespace(resume=False, out=str(tmp_path / "nowhere")))
+    assert capsys.readouterr().err == ""

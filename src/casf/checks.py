@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -37,6 +38,24 @@ def require_positive(t: Tensor, name: str, *, allow_zero: bool = False) -> None:
     if bad.any():
         bound = "non-negative" if allow_zero else "positive"
         raise ValueError(f"{name} must be {bound}, got {t.tolist()}")
+
+
+def require_number(value: float, name: str, *, positive: bool = False) -> float:
+    """``value`` as a float, finite and >= 0 (> 0 with ``positive``): margins, noise levels, gains."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a number, got {value!r}") from err
+    if not (0.0 < number if positive else 0.0 <= number) or not math.isfinite(number):
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+    return number
+
+
+def require_count(value: int, name: str, *, minimum: int = 1) -> int:
+    """``value`` as an int >= ``minimum``: rollouts, steps, batch sizes, dimensions."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
 
 
 def check_points(x: Tensor, dim: int, name: str = "x") -> None:

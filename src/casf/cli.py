@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from casf.cli_arm import add_arm_commands
+from casf.cli_arm import add_arm_commands, note_resume
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
@@ -143,6 +143,7 @@ def cmd_train_pusht(args) -> None:
 
     overrides = {k: v for k, v in (("steps", args.steps), ("hidden", args.hidden), ("seed", args.seed)) if v is not None}
     config = pusht_config(args.obs, **overrides)
+    note_resume(args)
     policy = train_pusht(_pusht_data(args), args.out, config, resume=args.resume, progress=not args.no_progress,
                          time_budget=args.time_budget)
     print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")
@@ -207,7 +208,8 @@ def _lasa_setup(args):
     overrides = {"seed": args.seed}
     if args.quick:
         overrides.update(steps=300, hidden=128, depth=2, warmup_steps=30)
-    if args.train_steps:
+    _positive(args, "train_steps")
+    if args.train_steps is not None:
         overrides["steps"] = args.train_steps
     if args.gain is not None:
         overrides["gain"] = args.gain
@@ -357,7 +359,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default=os.environ.get("CASF_CACHE", "casf-cache"),
                         help="trained policies are cached here (default $CASF_CACHE or ./casf-cache)")
     parser.add_argument("--quick", action="store_true", help="a small policy trained for 300 steps (smoke test)")
-    parser.add_argument("--train-steps", type=int, default=0, help="override the training steps")
+    parser.add_argument("--train-steps", type=int, help="override the training steps")
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
@@ -392,8 +394,16 @@ def add_sdf_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true")
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with its errors as every other user mistake: one line ``casf: error: ...``, exit status 2
+    (argparse prints its usage block first; the line names the command's --help instead)."""
+
+    def error(self, message: str):
+        self.exit(2, f"casf: error: {message} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="casf", description="Constraint-aware streaming flow policies.")
+    parser = Parser(prog="casf", description="Constraint-aware streaming flow policies.")
     sub = parser.add_subparsers(dest="command", required=True)
 
     plot = sub.add_parser("plot", help="figures").add_subparsers(dest="figure", required=True)
@@ -534,14 +544,18 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     args.command_line = shlex.join(["casf", *argv])
     try:
-        _check_outputs(args)
+        _check_common_options(args)
         args.func(args)
     except (ValueError, OSError) as err:  # OSError: a path or a host the user gave (missing, a directory, unreachable)
         parser.exit(2, f"casf: error: {err}\n")
 
 
-def _check_outputs(args) -> None:
-    """Before any work: output files must not be directories, output folders must not be files."""
+def _check_common_options(args) -> None:
+    """Before any work: seeds are non-negative (numpy refuses the others, torch takes them); output files must
+    not be directories, output folders must not be files."""
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed < 2**63:
+        raise ValueError(f"--seed must be a non-negative integer below 2**63, got {seed}")
     for name, folder in (("json", False), ("trajectories", False), ("plots", True), ("cache", True)):
         value = getattr(args, name, None)
         if value and Path(value).exists() and Path(value).is_dir() != folder:

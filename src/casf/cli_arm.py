@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from casf.checks import require_number
+
 ARM_ROBOTS = ("panda", "ur5e")
 # joint speed limits (rad/s) of the real arms, base to wrist
 VELOCITY_LIMITS = {"panda": (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), "ur5e": (3.1416,) * 6}
@@ -38,10 +40,11 @@ def cmd_gen_demos(args) -> None:
     robot, task = _robot(args.robot), _task(args.task)
     noise = PERTURBED_NOISE if args.noise is None else args.noise
     count = recipe(robot.name, task).count if args.count is None else args.count
-    if args.perturbed < 0 or not noise > 0.0:
-        raise ValueError(f"--perturbed must be >= 0 and --noise > 0, got {args.perturbed} and {noise}")
-    if args.posture_noise is not None and not args.posture_noise >= 0.0:
-        raise ValueError(f"--posture-noise must be >= 0, got {args.posture_noise}")
+    if args.perturbed < 0:
+        raise ValueError(f"--perturbed must be >= 0, got {args.perturbed}")
+    require_number(noise, "--noise", positive=True)
+    if args.posture_noise is not None:
+        require_number(args.posture_noise, "--posture-noise")
     bar = tqdm(total=count + args.perturbed, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
 
     def progress(kept: int, attempts: int) -> None:
@@ -57,6 +60,12 @@ def cmd_gen_demos(args) -> None:
           f"{demos.attempts} expert replays (posture spread {demos.posture_noise:g} rad)")
 
 
+def note_resume(args) -> None:
+    """--resume with no train state in --out trains from the start (a restartable job's first run): say so."""
+    if args.resume and not (Path(args.out) / "train_state.safetensors").is_file():
+        print(f"casf: no train state in {args.out} to resume: training from step 0", file=sys.stderr)
+
+
 def cmd_train_arm(args) -> None:
     from casf.arm.demos import load_demos
     from casf.arm.policy import arm_config, train_arm
@@ -65,6 +74,7 @@ def cmd_train_arm(args) -> None:
     if demos.robot != args.robot or demos.task != args.task:
         raise ValueError(f"{args.demos} holds {demos.robot}/{demos.task} demonstrations, not {args.robot}/{args.task}")
     overrides = {k: v for k, v in (("steps", args.steps), ("hidden", args.hidden), ("seed", args.seed)) if v is not None}
+    note_resume(args)
     policy = train_arm(demos, args.out, arm_config(demos, **overrides), resume=args.resume, progress=not args.no_progress,
                        time_budget=args.time_budget)
     print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")

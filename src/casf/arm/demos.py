@@ -29,6 +29,7 @@ from casf.arm.episode import run_episode
 from casf.arm.ik import ik_track
 from casf.arm.tasks import TASKS, expert_path, sample_task
 from casf.checkpoint import load_checkpoint, save_checkpoint
+from casf.checks import require_number
 from casf.robots import Robot
 
 DEMOS_KIND = "casf-arm-demos"
@@ -157,10 +158,9 @@ def generate_demos(robot: Robot, task: str, count: int | None = None, seed: int 
     posture_noise = chosen.posture_noise if posture_noise is None else float(posture_noise)
     if count < 1:
         raise ValueError(f"count must be >= 1, got {count}")
-    if perturbed < 0 or not noise > 0.0:
-        raise ValueError(f"perturbed must be >= 0 and noise > 0, got {perturbed} and {noise}")
-    if not posture_noise >= 0.0:
-        raise ValueError(f"posture_noise must be >= 0, got {posture_noise}")
+    if perturbed < 0:
+        raise ValueError(f"perturbed must be >= 0, got {perturbed}")
+    noise, posture_noise = require_number(noise, "noise", positive=True), require_number(posture_noise, "posture_noise")
     replays = functools.partial(_kept_replays, robot, task, dt=dt, posture_noise=posture_noise)
     observations, targets, seeds, clean = replays(count, seed * SEED_STRIDE, max_attempts or 3 * count, noise=0.0, progress=progress)
     if len(seeds) < count:

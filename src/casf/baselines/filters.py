@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 from casf.baselines.halfspace_qp import SLACK_WEIGHT, check_solver, constraint_slack, solve_halfspace_qp
+from casf.checks import require_number
 from casf.fields import DistanceField
 from casf.handler import ConstraintHandler
 
@@ -63,10 +64,9 @@ class HardProjection(_HalfSpaceFilter):
 
     def __init__(self, fields: DistanceField | Sequence[DistanceField], margin: float = 0.0, *, solver: str = "daqp",
                  slack_weight: float = SLACK_WEIGHT):
-        if not margin >= 0.0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
+        margin = require_number(margin, "margin")
         super().__init__(fields, solver, fast_path=True, slack_weight=slack_weight)
-        self.margin = float(margin)
+        self.margin = margin
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
         return d.new_zeros(d.shape), d <= self.margin
@@ -97,8 +97,7 @@ class CBFQP(_HalfSpaceFilter):
     ):
         if not gamma > 0.0:
             raise ValueError(f"gamma must be > 0, got {gamma}")
-        if not margin >= 0.0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
+        margin = require_number(margin, "margin")
         super().__init__(fields, solver, fast_path=closed_form, slack_weight=slack_weight)
         self.gamma = float(gamma)
         self.margin = float(margin)

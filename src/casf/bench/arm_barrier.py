@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from casf.arm.handlers import ESCAPE
+from casf.checks import require_count, require_number
 from casf.methods import ROBOT_METHODS, make_handler
 from casf.robots import Robot
 from casf.robots.scene import MujocoScene, scene_fields
@@ -62,6 +63,7 @@ def run_arm_barrier(robot_name: str = "panda", methods=BARRIER_METHODS, rollouts
                     dt: float = 0.02, seed: int = 0, progress: Callable[[str], None] | None = None) -> list[dict]:
     """One row per method (a name of :data:`BARRIER_METHODS`): MuJoCo collision rate, max penetration, min clearance,
     joint-limit crossings, step use."""
+    rollouts, steps, dt = require_count(rollouts, "rollouts"), require_count(steps, "steps"), require_number(dt, "dt", positive=True)
     robot = Robot.load(robot_name)
     specs, link = elbow_scene(robot)
     scene = MujocoScene(robot, specs)

@@ -327,13 +327,17 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
               specs: list[dict] | None = None, params: dict[str, dict] | None = None, progress: bool = True) -> ShapeRun:
     """Train (or load) the shape's policy and evaluate every method from the test starts."""
     shape = load_lasa(name, protocol.downsample)
-    policy = trained_policy(shape, protocol, config, cache, progress)
     specs = specs if specs is not None else default_obstacles(shape, protocol)
     obstacles = [field_from_spec(s, f"{name}[{i}]") for i, s in enumerate(specs)]
     clearance = clearance_function(obstacles)
-
     truth = shape.demos[protocol.test_demo].numpy()
     starts, goal = perturbed_starts(shape, protocol, config.seed), shape.demos[protocol.test_demo][-1].float()
+    inside = clearance(starts.numpy())
+    if not inside.min() > 0.0:  # before training: from inside there is nothing to shape (a goal inside is only never reached)
+        i = int(np.flatnonzero(~(inside > 0.0))[0])
+        raise ValueError(f"{name}: start {i} ({starts[i, 0]:.3f}, {starts[i, 1]:.3f}) lies inside its obstacles "
+                         f"(clearance {inside[i]:.3g}); move or shrink them")
+    policy = trained_policy(shape, protocol, config, cache, progress)
     steps = int(round(protocol.budget_factor * len(truth)))
     run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
                                   protocol.observation).numpy()

@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterable
 import torch
 
 from casf.baselines import CBFQP, HardProjection
+from casf.checks import require_count, require_number
 from casf.fields import Sphere
 from casf.handler import ConstraintHandler
 from casf.shaping import CASF
@@ -67,6 +68,14 @@ def time_call(fn: Callable[[], object], min_time: float, sync: Callable[[], None
     return statistics.median(samples)
 
 
+def _counts(values: Iterable[int], name: str) -> list[int]:
+    """A non-empty list of integers >= 1, checked (dimensions, constraint counts, batch sizes)."""
+    values = [require_count(v, name) for v in values]
+    if not values:
+        raise ValueError(f"{name} must name at least one size")
+    return values
+
+
 def run_speed(
     dims: Iterable[int] = DIMS,
     constraints: Iterable[int] = CONSTRAINTS,
@@ -83,6 +92,8 @@ def run_speed(
 
     The per-sample solver loop is timed up to ``max_loop_batch`` samples (its cost is linear in the batch).
     """
+    dims, constraints, batches = _counts(dims, "dims"), _counts(constraints, "constraints"), _counts(batches, "batches")
+    require_number(min_time, "min_time", positive=True)
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     g = torch.Generator().manual_seed(seed)
     rows = []
@@ -146,6 +157,9 @@ def run_arm_speed(robots: Iterable[str] = ("panda",), obstacles: int = 8, batche
     from casf.robots import Robot
     from casf.robots.scene import scene_fields
 
+    batches = _counts(batches, "batches")
+    require_count(obstacles, "obstacles", minimum=0)
+    require_number(min_time, "min_time", positive=True)
     g = torch.Generator().manual_seed(seed)
     rows = []
     for name in robots:

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from casf.checks import as_parameter, require_positive
+from casf.checks import as_parameter, require_number, require_positive
 from casf.fields.base import DistanceField
 from casf.fields.bounds import InsideBox
 from casf.fields.primitives import Box, Sphere
@@ -98,6 +98,8 @@ def load_scenario(source: Scenario | Mapping[str, Any] | str | Path) -> Scenario
 
 def _number(value: Any, where: str) -> float:
     try:
+        if isinstance(value, (str, bool)):  # float("10") and float(True) would pass: a JSON number is meant
+            raise TypeError(type(value).__name__)
         out = float(value)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{where} must be a number, got {value!r}") from err
@@ -216,10 +218,8 @@ class RescaledField(DistanceField):
         if offset.shape != (self.dim,) or scale.shape != (self.dim,):
             raise ValueError(f"offset and scale must have shape ({self.dim},), got {tuple(offset.shape)} and {tuple(scale.shape)}")
         require_positive(scale, "scale")
-        if not margin >= 0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
         self.field = field
-        self.margin = float(margin)
+        self.margin = require_number(margin, "margin")
         self.register_buffer("offset", offset)
         self.register_buffer("scale", scale)
         self.unit_gradient = field.unit_gradient and bool((scale == scale[0]).all())

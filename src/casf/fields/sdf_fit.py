@@ -116,6 +116,8 @@ def samples_from_points(points, normals, n: int = 30_000, seed: int = 0) -> SDFS
     check_points(normals, points.shape[1], "normals")
     normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     lo, hi = points.min(0).values, points.max(0).values
+    if not (hi - lo).max() > 0:
+        raise ValueError(f"the {len(points)} points coincide: a point cloud needs an extent to fit a distance field to")
     g = torch.Generator().manual_seed(seed)
     query, on_surface = _mixture(n, points, lo, hi, g)
     dist, index = cKDTree(points.numpy()).query(query.numpy())

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from casf.checks import as_parameter, check_finite, check_points, check_same_shape, require_positive
+from casf.checks import as_parameter, check_finite, check_points, check_same_shape, require_number, require_positive
 from casf.fields import ConstraintRows, DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
@@ -129,9 +129,7 @@ class CASF(ConstraintHandler):
             raise ValueError(f"gate_width must be in (0, 1], got {gate_width}")
         if not 0.0 < tangent_floor <= 1.0:
             raise ValueError(f"tangent_floor must be in (0, 1], got {tangent_floor}")
-        if not margin >= 0.0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
-        self.margin = float(margin)
+        self.margin = require_number(margin, "margin")
         self.gate_width = float(gate_width)
         self.tangent_floor = float(tangent_floor)
         if slide and schedule != "barrier":
