@@ -17,6 +17,7 @@ from casf.arm.sim import ArmSim
 from casf.arm.tasks import TASKS
 from casf.bench.arm import episode_seeds, paired_comparisons, run_arm, save_trajectories
 from casf.cli import main
+from casf.eval.stats import wilson_interval
 from casf.robots import Robot
 from casf.robots.scene import MujocoScene
 
@@ -192,8 +193,9 @@ def test_short_benchmark_episodes_under_physics_write_rows_and_trajectories(pand
         assert row["step_ms_max"] >= row["step_ms"] > 0  # the worst control step beside the mean
     assert rows[1]["ee_min_distance"] >= EE_CLEAR - 0.05  # the unshaped hand stays far from the body obstacle
     for row in rows:  # 95 % intervals around the rates, per-episode values on the benchmark's seeds
-        assert row["success_ci95"][0] <= row["success_rate"] <= row["success_ci95"][1]
-        assert row["collision_ci95"][0] <= row["collision_rate"] <= row["collision_ci95"][1]
+        n = len(runs.seeds)
+        assert row["success_ci95"] == list(wilson_interval(round(n * row["success_rate"]), n))
+        assert row["collision_ci95"] == list(wilson_interval(round(n * row["collision_rate"]), n))
         assert row["per_episode"]["seed"] == runs.seeds and row["per_episode"]["collision"] == [row["collision_rate"] == 1.0]
         assert row["per_episode"]["avoidable"] == [row["avoidable_rate"] == 1.0]  # the oracle's verdict on the obstacle
         assert row["success_rate_avoidable"] == (row["success_rate"] if row["avoidable_rate"] == 1.0 else None)

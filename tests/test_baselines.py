@@ -7,7 +7,7 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from casf import CBFQP, HardProjection, InsideBox, NoShaping, Sphere
+from casf import CBFQP, HalfSpace, HardProjection, InsideBox, NoShaping, Sphere
 from casf.baselines import solve_halfspace_qp
 
 F64 = torch.float64
@@ -41,12 +41,22 @@ def test_cbf_closed_form_for_one_constraint():
     assert torch.allclose(u, torch.tensor([[1.0, 1.0]], dtype=F64))
 
 
-def test_cbf_with_two_binding_constraints_uses_the_solver():
-    walls = InsideBox([0.0, 0.0], [1.0, 1.0])
-    x, v = torch.tensor([[0.0, 0.0]], dtype=F64), torch.tensor([[-1.0, -2.0]], dtype=F64)
-    u = CBFQP(walls, gamma=1.0)(x, v)  # both walls at d = 0: u >= 0 componentwise
-    assert torch.allclose(u, torch.zeros(1, 2, dtype=F64), atol=1e-9)
-    expected = qpsolvers.solve_qp(np.eye(2), -v[0].numpy(), -np.eye(2), np.zeros(2), solver="daqp")
+# Two walls through the origin at 45° to each other: u_x >= 0 and u_x + u_y >= 0. From v = (−1, −2) the joint
+# optimum is (0.5, −0.5) (only the second binds at the optimum); one wall after the other gives (0, −2), then (1, −1).
+OBLIQUE_WALLS = [HalfSpace([1.0, 0.0], 0.0), HalfSpace([1.0, 1.0], 0.0)]
+OBLIQUE_PUSH = torch.tensor([[-1.0, -2.0]], dtype=F64)
+
+
+def test_cbf_with_two_binding_constraints_uses_the_solver(monkeypatch):
+    calls = []
+    solve = qpsolvers.solve_qp
+    monkeypatch.setattr(qpsolvers, "solve_qp", lambda *a, **k: calls.append(k.get("solver")) or solve(*a, **k))
+    x = torch.zeros(1, 2, dtype=F64)
+    u = CBFQP(OBLIQUE_WALLS, gamma=1.0)(x, OBLIQUE_PUSH)  # both rows at d = 0: n_k·u >= 0
+    assert torch.allclose(u, torch.tensor([[0.5, -0.5]], dtype=F64), atol=1e-9)
+    assert calls == ["daqp"]  # two active rows: not the single-row closed form
+    normals = np.array([[1.0, 0.0], [1.0, 1.0]]) / np.array([[1.0], [np.sqrt(2.0)]])
+    expected = solve(np.eye(2), -OBLIQUE_PUSH[0].numpy(), -normals, np.zeros(2), solver="quadprog")
     assert np.allclose(u[0].numpy(), expected)
 
 
@@ -72,6 +82,9 @@ def test_projection_corner_is_handled_jointly():
     assert torch.allclose(HardProjection(walls)(x, v), torch.tensor([[0.0, 0.5]], dtype=F64))
     v = torch.tensor([[-1.0, -1.0]], dtype=F64)
     assert torch.allclose(HardProjection(walls)(x, v), torch.zeros(1, 2, dtype=F64), atol=1e-9)
+    # oblique walls: the joint projection, not one wall after the other ((1, −1))
+    u = HardProjection(OBLIQUE_WALLS)(torch.zeros(1, 2, dtype=F64), OBLIQUE_PUSH)
+    assert torch.allclose(u, torch.tensor([[0.5, -0.5]], dtype=F64), atol=1e-9)
 
 
 def test_no_shaping_is_the_identity_and_checks_input():
@@ -92,11 +105,18 @@ def test_unknown_solver_and_bad_parameters():
         HardProjection(Sphere([0.0, 0.0], 0.5), margin=-1.0)
 
 
-def test_shaping_figure_has_a_panel_per_method(tmp_path):
+def test_shaping_figure_has_a_panel_per_method(tmp_path, monkeypatch):
+    import casf.plots.shaping_figure as shaping_figure
     from casf.plots.shaping_figure import plot_shaping
 
+    figures = []
+    save = shaping_figure.save_figure
+    monkeypatch.setattr(shaping_figure, "save_figure", lambda fig, out, dpi: figures.append(fig) or save(fig, out, dpi))
     out = plot_shaping(tmp_path / "shaping.png", methods=("none", "cbf", "casf-barrier"), resolution=15)
-    assert out.stat().st_size > 10_000
+    assert out.is_file() and out.stat().st_size > 10_000
+    panels = [ax for ax in figures[0].axes if ax.get_visible() and ax.get_title()]
+    assert [ax.get_title() for ax in panels] == ["none", "cbf", "casf-barrier"]
+    assert all(len(ax.lines) >= 5 for ax in panels)  # the five rollouts in every panel
 
 
 def test_cbf_inside_two_opposing_obstacles_relaxes_instead_of_raising():

@@ -17,8 +17,8 @@ from casf.cli import main
     (["bench", "barrier", "--scenes", "nope"], "unknown barrier scene 'nope'"),
     (["bench", "sdf", "--scenes", "nope"], "unknown SDF scene 'nope'; choose from sphere, vase, box, torus, link, u-shape"),
     (["bench", "sdf", "--scenes", "sphere,nope", "--steps", "1000000"], "unknown SDF scene 'nope'"),  # before the sphere's fit
-    (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "Nope"),
-    (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "file.json"),
+    (["bench", "lasa", "--shapes", "Nope", "--quick", "--no-progress"], "unknown LASA shape 'Nope'; choose from"),
+    (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "cannot read scenario /no/such/file.json: [Errno 2]"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
     (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
@@ -43,7 +43,7 @@ from casf.cli import main
     (["bench", "lasa-sweep", "--methods", "none", "--quick"], "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
     (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),
     (["bench", "lasa", "--cache", sys.executable, "--quick"], "is a file; give a folder"),
-    (["demo", "--quick", "--out", sys.executable], "File exists"),  # an OSError from the user's path: one line too
+    (["demo", "--quick", "--out", sys.executable], f"[Errno 17] File exists: '{sys.executable}'"),  # an OSError from the user's path: one line too
     (["bench", "lasa", "--train-steps", "0", "--quick"], "--train-steps must be a positive number, got 0"),
     (["bench", "barrier", "--seed", "-1"], "--seed must be a non-negative integer below 2**63, got -1"),
     (["bench", "lasa", "--observation", "nope"], "argument --observation: invalid choice: 'nope'"),  # argparse's own: one line

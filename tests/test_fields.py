@@ -135,8 +135,9 @@ def test_batch_shapes_agree_per_sample(batch, seed):
     for name, field in fields.items():
         d, g = field.distance_and_gradient(x)
         assert d.shape == batch and g.shape == (*batch, 3), name
-        d_each = torch.stack([field(p) for p in flat]) if flat.shape[0] else d.reshape(-1)
-        assert torch.allclose(d.reshape(-1), d_each), name
+        each = [field.distance_and_gradient(p[None]) for p in flat]  # every sample alone, in a batch of one
+        assert torch.allclose(d.reshape(-1), torch.cat([e[0] for e in each])), name
+        assert torch.allclose(g.reshape(-1, 3), torch.cat([e[1] for e in each])), name
 
 
 def test_float32_and_float64_agree():

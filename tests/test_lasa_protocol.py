@@ -1,5 +1,6 @@
 """The LASA protocols: the prototype's obstacle placement, seeded perturbed starts, per-shape tuning's rule."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -68,10 +69,11 @@ def test_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
     assert plain == policy_cache_path(shape, LasaProtocol(detour_copies=0, start_sigma=0.5, detour_sigma=0.5, detour_decay=0.3),
                                       config, tmp_path)
     starts = policy_cache_path(shape, LasaProtocol(detour_copies=0, start_copies=8), config, tmp_path)
-    assert plain != starts != policy_cache_path(shape, LasaProtocol(detour_copies=0, start_copies=8, start_sigma=0.3), config, tmp_path)
+    starts_sigma = policy_cache_path(shape, LasaProtocol(detour_copies=0, start_copies=8, start_sigma=0.3), config, tmp_path)
     detour = policy_cache_path(shape, LasaProtocol(), config, tmp_path)  # the default: 8 detour copies
-    assert plain != detour != policy_cache_path(shape, LasaProtocol(detour_decay=0.2), config, tmp_path)
-    assert detour != policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
+    detour_decay = policy_cache_path(shape, LasaProtocol(detour_decay=0.2), config, tmp_path)
+    both = policy_cache_path(shape, LasaProtocol(start_copies=8), config, tmp_path)
+    assert len({plain, starts, starts_sigma, detour, detour_decay, both}) == 6  # every used setting its own key
 
 
 def test_the_actions_executed_per_plan_share_one_cached_policy(tmp_path):
@@ -106,3 +108,21 @@ def test_bad_protocol_values_are_errors():
         LasaProtocol(placement="random")
     with pytest.raises(ValueError, match="starts must be >= 1"):
         LasaProtocol(starts=0)
+
+
+def test_the_geometry_floor_presses_a_path_onto_the_boundary_and_keeps_the_rest():
+    """A straight path through a circle: the points inside land on it (exact clearance 0), the others stay; its
+    masked F.D. against the straight path is what going round a semicircle of radius 0.3 costs at the least."""
+    from casf.bench.lasa import clearance_function, pressed_onto_boundary
+    from casf.eval.metrics import masked_frechet
+    from casf.fields import Sphere
+
+    obstacles = [Sphere([0.0, 0.01], 0.3), Sphere([0.2, 0.05], 0.2)]  # overlapping: pressed out of the union
+    line = np.stack([np.linspace(-1.0, 1.0, 401), np.zeros(401)], -1)
+    pressed = pressed_onto_boundary(line, obstacles)
+    clearance = clearance_function(obstacles)
+    inside = clearance(line) < 0
+    assert inside.sum() > 100 and np.allclose(pressed[~inside], line[~inside])
+    assert np.abs(clearance(pressed)[inside]).max() < 1e-9  # on the union's boundary, not inside either circle
+    floor = masked_frechet(pressed, line, clearance)
+    assert 0.05 < floor < masked_frechet(line + np.array([0.0, 0.35]), line, clearance)  # below a path lifted clear of it

@@ -98,8 +98,9 @@ def test_learned_non_convex_obstacle_shapes_as_safely_as_the_exact_one():
     field, metrics = fitted(exact, [-0.6, -0.6], [0.6, 0.6], SDFFitConfig(hidden=64, depth=3, steps=1500, batch_size=2048))
     result = shaping_comparison(exact, field, margin=metrics["surface_max_error"] * metrics["diagonal"], starts=64)
     assert result["mpd_exact"] == 0.0 and result["mpd_learned"] == 0.0, result
-    # not by stopping: as many rollouts reach the goal round the learned U as round the exact one (measured 8 and 6 of 64)
-    assert result["reached_learned"] > 0.0 and result["reached_learned"] >= result["reached_exact"] - 0.1, result
+    # not by stopping: as many rollouts reach the goal round the learned U as round the exact one, one fewer at most
+    # (measured 8 of 64 round the learned one, 6 round the exact one)
+    assert result["reached_exact"] > 0.0 and 64 * result["reached_learned"] >= 64 * result["reached_exact"] - 1.0, result
     x = torch.stack([torch.linspace(-0.3, 0.3, 7), torch.full((7,), -0.9)], -1)  # unshaped, the same field: into the U
     crossed = torch.stack([x + s * (torch.tensor([0.0, 0.9]) - x) for s in torch.linspace(0, 1, 200)])
     assert exact(crossed.double()).min() < -0.1

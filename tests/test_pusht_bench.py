@@ -88,7 +88,7 @@ def test_the_command_line_checks_the_policy_kind_and_the_protocol(tiny_policy, c
 def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(tiny_policy):
     from casf.bench.pusht import PushTProtocol, paired_comparisons, pusht_handler, run_pusht
     from casf.envs.pusht import default_scenario, pixel_fields
-    from casf.eval.stats import format_paired
+    from casf.eval.stats import format_paired, paired_difference, wilson_interval
     from casf.methods import METHODS
 
     policy, _ = tiny_policy
@@ -96,7 +96,7 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     rows, episodes = run_pusht(policy, scenario, "circle", METHODS, PushTProtocol(episodes=3, max_steps=40), 0.77, log=lambda _: None)
     assert [r["method"] for r in rows] == list(METHODS)
     for r in rows:
-        assert r["episodes"] == 3 and 0.0 <= r["coverage"] <= 1.0 and r["path_length"] >= 0.0
+        assert r["episodes"] == 3 and 0.0 <= r["coverage"] <= 1.0 and r["path_length"] > 0.0  # every method moved the agent
     # the barrier's commanded positions never enter the inflated obstacle (the shaped flow in pixels)
     # Starts 0.5 px outside the inflated circle (50 + 15 px) all round it: whichever way the policy moves, some
     # unshaped commands enter; the barrier's never do.
@@ -117,8 +117,7 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     assert np.isfinite([e["coverage"] for e in episodes["casf-barrier"]]).all()
     # intervals and per-episode values in every row; every CASF variant against every baseline, on the same seeds
     for r in rows:
-        lo, hi = r["success_ci95"]
-        assert 0.0 <= lo <= r["success_rate"] <= hi <= 1.0
+        assert r["success_ci95"] == list(wilson_interval(sum(e["success"] for e in episodes[r["method"]]), 3))
         assert r["per_episode"]["success"] == [e["success"] for e in episodes[r["method"]]]
     pairs = paired_comparisons(rows)
     assert {(p["method"], p["against"]) for p in pairs} == {(m, b) for m in ("casf", "casf-barrier", "casf-directional")
@@ -126,7 +125,8 @@ def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(ti
     for p in pairs:
         a, b = (np.mean([e["success"] for e in episodes[k]]) for k in (p["method"], p["against"]))
         assert p["success_difference"] == pytest.approx(a - b)
-        assert p["success_difference_ci95"][0] <= p["success_difference"] <= p["success_difference_ci95"][1]
+        d = paired_difference([e["success"] for e in episodes[p["method"]]], [e["success"] for e in episodes[p["against"]]])
+        assert p["success_difference_ci95"] == [d["lo"], d["hi"]] and p["success_difference"] == d["difference"]
     assert "casf-barrier − cbf" in format_paired(pairs)
     shuffled = [{**r, "per_episode": {k: v[::-1] for k, v in r["per_episode"].items()}} if r["method"] == "cbf" else r for r in rows]
     with pytest.raises(ValueError, match="different seeds"):

@@ -88,12 +88,21 @@ def test_pair_distances_are_reused_until_the_configuration_or_an_obstacle_change
 
     sphere = Sphere(torch.tensor([[0.4, 0.0, 0.5]], dtype=torch.float64), 0.05)
     constraints = RobotConstraints(panda, sphere)
+    calls = []
+    compute = constraints._pair_distances
+    constraints._pair_distances = lambda x: calls.append(len(x)) or compute(x)
     q = random_q(panda, 2, 5)
     first = constraints.checked_t(q.T.contiguous())
     assert torch.equal(constraints.rows_t(q.T.contiguous()).checked, first)  # the rows reuse the check's distances
+    assert calls == [2]  # computed once for both
+    constraints.checked_t((q + 1e-3).T.contiguous())  # another configuration: recomputed
+    assert calls == [2, 2]
+    constraints.checked_t(q.T.contiguous())  # only the last answer is kept
+    assert calls == [2, 2, 2]
     with torch.no_grad():
         sphere.center += 0.1  # moved in place: recomputed
     moved = constraints.checked_t(q.T.contiguous())
+    assert calls == [2, 2, 2, 2]
     fresh = RobotConstraints(panda, Sphere(sphere.center.clone(), 0.05)).checked_t(q.T.contiguous())
     assert not torch.allclose(moved, first) and torch.equal(moved, fresh)
 
@@ -133,10 +142,18 @@ def test_body_spheres_lie_inside_and_cover_the_collision_surface_where_mujoco_pl
     for link in set(links.tolist()):
         hulls = []
         for g in np.flatnonzero((model.geom_bodyid == link) & ((model.geom_contype > 0) | (model.geom_conaffinity > 0))):
-            if model.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
-                continue
-            mesh = model.geom_dataid[g]
-            vert = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]].astype(np.float64)
+            kind, size = model.geom_type[g], model.geom_size[g]
+            if kind == mujoco.mjtGeom.mjGEOM_MESH:
+                mesh = model.geom_dataid[g]
+                vert = model.mesh_vert[model.mesh_vertadr[mesh]: model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]].astype(np.float64)
+            else:  # primitives in their geom frame (MuJoCo's sizes: half extents, radius and half length)
+                geom = mujoco.mjtGeom
+                primitive = {int(geom.mjGEOM_BOX): lambda: trimesh.creation.box(extents=2 * size),
+                             int(geom.mjGEOM_SPHERE): lambda: trimesh.creation.icosphere(radius=size[0]),
+                             int(geom.mjGEOM_CAPSULE): lambda: trimesh.creation.capsule(height=2 * size[1], radius=size[0]),
+                             int(geom.mjGEOM_CYLINDER): lambda: trimesh.creation.cylinder(radius=size[0], height=2 * size[1])}
+                assert int(kind) in primitive, f"link {robot.body_names[link]}: collision geom type {kind} not checked here"
+                vert = primitive[int(kind)]().vertices
             hulls.append(trimesh.Trimesh(vert @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]).convex_hull)
         if not hulls:
             continue

@@ -127,7 +127,10 @@ def test_batch_shapes_give_the_same_per_sample_answers(batch, seed, k):
     v = torch.randn(*batch, 2, generator=g, dtype=F64)
     u = shaper(x, v)
     assert u.shape == x.shape
-    each = torch.stack([shaper(a, b) for a, b in zip(x.reshape(-1, 2), v.reshape(-1, 2))]) if x.dim() > 1 else u
+    if x.dim() > 1:
+        each = torch.stack([shaper(a, b) for a, b in zip(x.reshape(-1, 2), v.reshape(-1, 2))])
+    else:  # one unbatched sample against the same sample in a batch of one
+        each = shaper(x[None], v[None])
     assert torch.allclose(u.reshape(-1, 2), each.reshape(-1, 2))
 
 
@@ -146,12 +149,13 @@ def test_inside_an_obstacle_the_result_is_finite_and_does_not_push_further_in():
     sphere = Sphere([0.0, 0.0], 1.0)
     x = torch.tensor([[0.5, 0.0], [0.0, -0.2], [0.0, 0.0]], dtype=F64)
     v = torch.tensor([[-1.0, 0.3], [0.0, 1.0], [1.0, 1.0]], dtype=F64)
-    for schedule in ("paper", "barrier"):
-        u = CASF(sphere, schedule=schedule)(x, v)
-        assert torch.isfinite(u).all()
-    u = CASF(sphere, schedule="barrier")(x, v)
     n = sphere.gradient(x)
-    assert ((u * n).sum(-1) >= -1e-12).all()  # blocked: no inward motion at all
+    paper = CASF(sphere, schedule="paper")(x, v)
+    assert torch.isfinite(paper).all()
+    assert ((paper * n).sum(-1).abs() < 0.1 * (v * n).sum(-1).abs()).all()  # the paper's metric only attenuates the normal part
+    u = CASF(sphere, schedule="barrier")(x, v)
+    assert torch.isfinite(u).all()
+    assert ((u * n).sum(-1).abs() <= 1e-12).all()  # blocked: no motion along the normal at all, in or out
 
 
 def test_k_greater_than_d_exact_when_constraints_are_blocked():
@@ -303,11 +307,15 @@ def test_max_euler_step_on_and_inside_a_constraint_is_finite_and_documented():
     v = torch.tensor([[-1.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, 1.0], [0.0, 0.0]], dtype=F64)
     for directional in (False, True):
         shaper = CASF(walls, schedule="barrier", directional=directional)
-        step = shaper.max_euler_step(x, v)
+        step, u = shaper.max_euler_step(x, v), shaper(x, v)
         assert not torch.isnan(step).any()
         assert torch.isinf(step[[0, 1, 4]]).all()  # blocked (nothing left approaching) or not moving
-        assert step[2] >= 0.9  # departing: only the far wall, 1 away, bounds it
-        assert 0.0 < step[3] < math.inf  # sliding along the wall it is inside (β < 0: faster): only the far wall bounds it
+        if directional:  # departing: only the far wall, 1 away, bounds it
+            assert u[2, 0] > 0.99 and step[2].item() == pytest.approx(1.0 / u[2, 0].item(), rel=1e-9)
+        else:  # on the wall the plain barrier's metric is infinite in every direction: departing is held too
+            assert torch.equal(u[2], torch.zeros(2, dtype=F64)) and torch.isinf(step[2])
+        # sliding along the wall it is inside: only the far wall, 0.5 away, bounds it
+        assert u[3, 1] > 0.0 and step[3].item() == pytest.approx(0.5 / u[3, 1].item(), rel=1e-9)
     # three walls blocked at once in 2-D (a corner with a third wall through it): a defined step that goes nowhere deeper
     corner = CASF([InsideBox([0.0, 0.0], [1.0, 1.0]), HalfSpace([1.0, 1.0], 0.0)], schedule="barrier")
     x0, v0 = torch.zeros(1, 2, dtype=F64), torch.tensor([[-1.0, -0.5]], dtype=F64)
@@ -339,7 +347,7 @@ def test_max_euler_step_is_the_tangent_bound_when_barely_shaped():
     x = torch.tensor([[0.0, 1.0 + 1e-3]], dtype=F64)
     v = torch.tensor([[0.0, -1.0]], dtype=F64)
     step = barrier.max_euler_step(x, v)
-    assert 0 < step.item() < 1.01e-3 + 1e-9  # d / a with ṽ ≈ v: the tangent bound, no more
+    assert step.item() == pytest.approx(1e-3, rel=1e-9)  # d / a with ṽ = v: the tangent bound, no more, no less
     assert torch.isinf(shaper.max_euler_step(x, v)).all()  # the paper schedule promises nothing
 
 

@@ -262,6 +262,20 @@ def clearance_function(obstacles: Sequence) -> Callable[[np.ndarray], np.ndarray
     return lambda points: stack(torch.as_tensor(points, dtype=torch.float64))[0].amin(-1).numpy()
 
 
+def pressed_onto_boundary(path: np.ndarray, obstacles: Sequence, passes: int = 8) -> np.ndarray:
+    """The path (T, 2) with every point inside the obstacles moved out along the normal of its deepest one,
+    x ← x − d_k(x) n_k(x) (exact for a sphere; repeated for overlaps): not a controller — it knows the whole path
+    and teleports — but the geometry's share of any masked F.D., the floor the methods are read against."""
+    stack = FieldStack(obstacles)
+    x = torch.as_tensor(path, dtype=torch.float64).clone()
+    for _ in range(passes):
+        d, n = stack(x)
+        k = d.argmin(-1, keepdim=True)
+        depth = d.gather(-1, k).squeeze(-1).clamp_max(0.0)
+        x = x - depth[:, None] * n.gather(-2, k[..., None].expand(-1, 1, x.shape[-1])).squeeze(-2)
+    return x.numpy()
+
+
 def trajectory_metrics(path: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray],
                        goal: np.ndarray, dt: float, protocol: LasaProtocol) -> dict:
     """The JSON metrics of one rollout (T, 2) against the unshaped rollout and the ground truth."""
@@ -343,6 +357,8 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
                                   protocol.observation).numpy()
     paths = {"none": run(None)}
     evaluate = lambda p: _evaluate(p, paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)  # noqa: E731
+    floor = [masked_frechet(pressed_onto_boundary(u, obstacles), u, clearance, protocol.clear_margin)
+             for u in paths["none"].transpose(1, 0, 2)]  # per start
     crosses = bool(clearance(truth).min() < 0.0)
     chosen = {**METHOD_PARAMS, **(params or {})}
     rows = []
@@ -361,7 +377,8 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
                 paths[method] = run(make_handler(method, obstacles, **chosen[method]).float())
             metrics = evaluate(paths[method])
         tuning = "per-shape (tuned on the test set)" if protocol.tuning == "per-shape" and method in TUNING_GRIDS else "train"
-        rows.append({"task": name, "method": method, **metrics, "params": chosen[method], "tuning": tuning,
+        rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": float(np.nanmean(floor)),
+                     "params": chosen[method], "tuning": tuning,
                      "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
     return ShapeRun(rows, paths, truth, shape, specs, policy, chosen)
 
@@ -384,7 +401,8 @@ def format_table(rows: list[dict]) -> str:
     """The paper's Table II layout: one block per metric, a row per method, a column per shape (and the mean).
 
     Several rows of one (shape, method) — leave-one-out folds — are averaged. Cells are means over the
-    rollouts from every start, except M.P.D. and min clearance (the worst start).
+    rollouts from every start, except M.P.D. and min clearance (the worst start). Under the masked F.D. a line
+    "(geometry floor)": the unshaped rollouts pressed onto the obstacles' boundary (:func:`pressed_onto_boundary`).
     """
     shapes = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -397,6 +415,9 @@ def format_table(rows: list[dict]) -> str:
             values = [float(np.mean([float(r[key]) for r in rows if r["task"] == s and r["method"] == m])) for s in shapes]
             mean = np.nanmean(values) if not all(np.isnan(values)) else float("nan")
             lines.append(f"  {m:<17}" + "".join(f"{v:>{width + 1}.4f}" for v in [*values, mean]))
+        if key == "masked_frechet" and all("masked_frechet_floor" in r for r in rows):  # the geometry's share
+            floor = [float(np.mean([r["masked_frechet_floor"] for r in rows if r["task"] == s])) for s in shapes]
+            lines.append(f"  {'(geometry floor)':<17}" + "".join(f"{v:>{width + 1}.4f}" for v in [*floor, np.nanmean(floor)]))
         lines.append("")
     return "\n".join(lines)
 
