@@ -74,6 +74,8 @@ def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):
 def test_demo_runs_end_to_end(tmp_path):
     main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--cache", str(tmp_path / "cache"), "--no-progress"])
     assert {"shaping.png", "lasa_Sshape.png", "lasa_sshape.json", "lasa_sshape_trajectories.npz"} <= {p.name for p in (tmp_path / "demo").iterdir()}
+    rows = {r["method"]: r for r in json.loads((tmp_path / "demo" / "lasa_sshape.json").read_text())["rows"]}
+    assert rows["none"]["mpd"] > 0.0 and rows["casf-barrier"]["mpd"] == 0.0 and rows["casf-directional"]["mpd"] == 0.0
 
 
 def test_report_source_digest_names_the_code_outside_a_checkout(tmp_path):

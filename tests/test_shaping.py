@@ -184,13 +184,20 @@ def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_n
     start = torch.randn(1000, 2, generator=g, dtype=F64) * 2.0
     start = start[(barrier.constraints(start)[0] > 0.05).all(-1)]
     target = torch.randn(len(start), 2, generator=g, dtype=F64) * 0.3  # aimed at the obstacles
+
+    def exact_clearance(x: torch.Tensor) -> torch.Tensor:  # closed forms, not casf's fields: the judge is independent
+        spheres = torch.stack([(x - torch.tensor(c, dtype=F64)).norm(dim=-1) - r for c, r in (([0.0, 0.0], 0.5), ([1.2, 0.4], 0.3))])
+        q = (x - torch.tensor([-0.6, 1.2], dtype=F64)).abs() - torch.tensor([0.3, 0.2], dtype=F64)
+        box = q.clamp_min(0.0).norm(dim=-1) + q.max(-1).values.clamp_max(0.0)
+        return torch.cat([spheres, box[None]]).min(0).values
+
     for shaper, expect_safe in ((barrier, True), (paper, False)):
         x = start.clone()
         min_d = torch.full((len(x),), math.inf, dtype=F64)
         for _ in range(1500):
             push = torch.nn.functional.normalize(target - x, dim=-1)  # a persistent inward push
             x, _ = shaper.euler_step(x, push, 0.01)
-            min_d = torch.minimum(min_d, barrier.constraints(x)[0].min(-1).values)
+            min_d = torch.minimum(min_d, exact_clearance(x))
         if expect_safe:
             assert (min_d > floor).all(), f"{int((min_d <= floor).sum())} rollouts crossed, min d = {min_d.min():.3g}"
         else:
