@@ -63,7 +63,7 @@ def cmd_gen_demos(args) -> None:
 def note_resume(args) -> None:
     """--resume with no train state in --out trains from the start (a restartable job's first run): say so."""
     if args.resume and not (Path(args.out) / "train_state.safetensors").is_file():
-        print(f"casf: no train state in {args.out} to resume: training from step 0", file=sys.stderr)
+        print(f"casf: note: no train state in {args.out} to resume: training from step 0", file=sys.stderr)
 
 
 def cmd_train_arm(args) -> None:

@@ -100,7 +100,7 @@ class CBFQP(_HalfSpaceFilter):
         margin = require_number(margin, "margin")
         super().__init__(fields, solver, fast_path=closed_form, slack_weight=slack_weight)
         self.gamma = float(gamma)
-        self.margin = float(margin)
+        self.margin = margin
 
     def _bounds(self, d: Tensor) -> tuple[Tensor, Tensor]:
         return -self.gamma * (d - self.margin), d.new_ones(d.shape, dtype=bool)

@@ -97,9 +97,9 @@ def load_scenario(source: Scenario | Mapping[str, Any] | str | Path) -> Scenario
 
 
 def _number(value: Any, where: str) -> float:
+    if isinstance(value, (str, bool)):  # float("10") and float(True) would pass: a JSON number is meant
+        raise ValueError(f"{where} must be a number, got {value!r}")
     try:
-        if isinstance(value, (str, bool)):  # float("10") and float(True) would pass: a JSON number is meant
-            raise TypeError(type(value).__name__)
         out = float(value)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{where} must be a number, got {value!r}") from err
