@@ -6,6 +6,7 @@ Needs the demonstrations (CASF_PUSHT_ZARR, set by the Makefile) and gym-pusht + 
 import json
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -79,7 +80,7 @@ def test_load_pusht_errors(tmp_path):
     group.create_array("meta/episode_ends", data=np.array([3]))
     with pytest.raises(ValueError, match="data/state"):
         load_pusht(tmp_path / "partial.zarr")
-    with pytest.raises(ValueError, match="episodes"):
+    with pytest.raises(ValueError, match=re.escape("episodes must lie in [0, 206), got [206]")):
         load_pusht(ZARR, episodes=[206])
 
 
@@ -150,7 +151,8 @@ def test_scenario_loading_and_errors(tmp_path):
         r"obstacles\[0\]\.radius must be positive": {"obstacles": [{"type": "sphere", "center": [200, 200], "radius": -1}]},
         "exactly the keys": {"obstacles": [{"type": "sphere", "center": [200, 200], "radius": 5, "rotation": 1}]},
         r"center must be a pair": {"obstacles": [{"type": "sphere", "center": [200], "radius": 5}]},
-        "scenario.bounds": {"bounds": [[300, 10], [200, 500]]},
+        r"scenario.bounds must satisfy 0 <= x0, y0 and x1, y1 <= 512 with x1 - x0 and y1 - y0 > 30 \(the agent's diameter\), "
+        r"got \[\[300, 10\], \[200, 500\]\]": {"bounds": [[300, 10], [200, 500]]},
         r"scenario.bounds\[1\]": {"bounds": [[10, 10], [200, "x"]]},
         "unknown keys": {"obstacle": []},
     }
