@@ -263,16 +263,17 @@ def clearance_function(obstacles: Sequence) -> Callable[[np.ndarray], np.ndarray
 
 
 def pressed_onto_boundary(path: np.ndarray, obstacles: Sequence, passes: int = 8) -> np.ndarray:
-    """The path (T, 2) with every point inside the obstacles moved out along the normal of its deepest one,
-    x ← x − d_k(x) n_k(x) (exact for a sphere; repeated for overlaps): not a controller — it knows the whole path
-    and teleports — but the geometry's share of any masked F.D., the floor the methods are read against."""
+    """Points (..., D) — a path (T, 2), or rollouts (T, S, 2) — with every point inside the obstacles moved out
+    along the normal of its deepest one, x ← x − d_k(x) n_k(x) (exact for a sphere; repeated for overlaps): not a
+    controller — it knows the whole path and teleports — but the geometry's share of any masked F.D., the floor the
+    methods are read against."""
     stack = FieldStack(obstacles)
-    x = torch.as_tensor(path, dtype=torch.float64).clone()
+    x = torch.as_tensor(path, dtype=torch.float64)
     for _ in range(passes):
-        d, n = stack(x)
-        k = d.argmin(-1, keepdim=True)
-        depth = d.gather(-1, k).squeeze(-1).clamp_max(0.0)
-        x = x - depth[:, None] * n.gather(-2, k[..., None].expand(-1, 1, x.shape[-1])).squeeze(-2)
+        d, n = stack(x)  # (..., K), (..., K, D)
+        k = d.argmin(-1, keepdim=True)  # (..., 1)
+        depth = d.gather(-1, k).clamp_max(0.0)  # (..., 1)
+        x = x - depth * n.gather(-2, k[..., None].expand(*k.shape, x.shape[-1])).squeeze(-2)
     return x.numpy()
 
 
@@ -357,8 +358,9 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
                                   protocol.observation).numpy()
     paths = {"none": run(None)}
     evaluate = lambda p: _evaluate(p, paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)  # noqa: E731
-    floor = [masked_frechet(pressed_onto_boundary(u, obstacles), u, clearance, protocol.clear_margin)
-             for u in paths["none"].transpose(1, 0, 2)]  # per start
+    pressed = pressed_onto_boundary(paths["none"], obstacles)  # (T, S, 2)
+    floor = float(np.nanmean([masked_frechet(pressed[:, s], paths["none"][:, s], clearance, protocol.clear_margin)
+                              for s in range(len(starts))]))
     crosses = bool(clearance(truth).min() < 0.0)
     chosen = {**METHOD_PARAMS, **(params or {})}
     rows = []
@@ -377,7 +379,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
                 paths[method] = run(make_handler(method, obstacles, **chosen[method]).float())
             metrics = evaluate(paths[method])
         tuning = "per-shape (tuned on the test set)" if protocol.tuning == "per-shape" and method in TUNING_GRIDS else "train"
-        rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": float(np.nanmean(floor)),
+        rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor,
                      "params": chosen[method], "tuning": tuning,
                      "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
     return ShapeRun(rows, paths, truth, shape, specs, policy, chosen)

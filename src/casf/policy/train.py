@@ -178,14 +178,10 @@ def _save(out: Path, policy, ema, opt, step: int, losses: list[float], notes: di
 def _check_same_run(meta: dict, notes: dict | None, config, path: Path) -> None:
     """A resumed run must be the one the state was written by: the same notes (robot, task, ...) and the same
     config but for ``steps`` (a run may be extended). States written before these were recorded pass."""
-    theirs, ours = meta.get("notes", {}), notes or {}
-    differ = sorted(k for k in set(theirs) & set(ours) if theirs[k] != ours[k])
-    if differ:
-        raise ValueError(f"{path} was written by another run ({', '.join(f'{k}: {theirs[k]!r}, not {ours[k]!r}' for k in differ)}); "
-                         "give a fresh --out or drop --resume")
     saved = {k: v for k, v in meta.get("config", {}).items() if k != "steps"}
     now = {k: v for k, v in json.loads(json.dumps(config.to_dict())).items() if k != "steps"}  # as JSON stored it
-    differ = sorted(k for k in set(saved) & set(now) if saved[k] != now[k])
-    if differ:
-        raise ValueError(f"{path} was written with another config ({', '.join(f'{k}: {saved[k]!r}, not {now[k]!r}' for k in differ)}); "
-                         "give a fresh --out or drop --resume")
+    for what, theirs, ours in (("by another run", meta.get("notes", {}), notes or {}), ("with another config", saved, now)):
+        differ = sorted(k for k in set(theirs) & set(ours) if theirs[k] != ours[k])
+        if differ:
+            raise ValueError(f"{path} was written {what} ({', '.join(f'{k}: {theirs[k]!r}, not {ours[k]!r}' for k in differ)}); "
+                             "give a fresh --out or drop --resume")
