@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +84,21 @@ def test_the_command_line_checks_the_policy_kind_and_the_protocol(tiny_policy, c
             main(["bench", "pusht", *argv, "--episodes", "1"])
         err = capsys.readouterr().err.strip().splitlines()
         assert exit_info.value.code == 2 and len(err) == 1 and message in err[0], err
+
+
+def test_a_margin_that_leaves_no_room_is_refused_before_any_episode(tiny_policy, monkeypatch):
+    import casf.bench.pusht as bench
+    from casf.envs.pusht import default_scenario
+
+    policy, _ = tiny_policy
+    monkeypatch.setattr(bench, "rollout_episodes", lambda *a, **k: pytest.fail("an episode ran before the margin was checked"))
+    protocol = bench.PushTProtocol(episodes=1, max_steps=2)
+    # the bounds [40, 472]² less the agent's 15 px leave at most 201 px of clearance, at the table's centre
+    for scenario, margin in (("circle", 1e9), ("bounds", 202.0)):
+        with pytest.raises(ValueError, match=re.escape(f"margin {margin:g} px leaves no point of the table clear")):
+            bench.run_pusht(policy, default_scenario(scenario), scenario, ["none", "casf-barrier"], protocol, 0.77,
+                            margin_px=margin, log=lambda _: None)
+    assert bench.pusht_handler("casf-barrier", default_scenario("bounds"), policy, margin_px=200.0) is not None
 
 
 def test_every_method_runs_three_episodes_and_the_barrier_commands_stay_clear(tiny_policy):

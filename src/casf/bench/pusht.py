@@ -229,8 +229,19 @@ def pusht_handler(method: str, scenario: Scenario, policy: StreamingFlowPolicy, 
     scale = float(policy.action_normalizer.scale(torch.zeros(1)).mean())
     converted = pixel_params(method, params if params is not None else METHOD_PARAMS[method], scale)
     if method != "none" and margin_px:
+        _check_margin_leaves_room(fields, margin_px)
         converted["margin"] = converted.get("margin", 0.0) + margin_px
     return make_handler(method, fields, **converted)
+
+
+def _check_margin_leaves_room(fields: Sequence, margin_px: float, spacing_px: float = 2.0) -> None:
+    """Refuse a margin that leaves no point of the table (on a grid of ``spacing_px``) clear of every field by it."""
+    axis = torch.arange(0.0, TABLE_SIZE + spacing_px / 2, spacing_px, dtype=torch.float64)
+    grid = torch.cartesian_prod(axis, axis)  # (G², 2) pixels
+    clearance = torch.stack([f(grid) for f in fields]).amin(dim=0)  # (G²,)
+    if not float(clearance.max()) > margin_px:
+        raise ValueError(f"margin {margin_px:g} px leaves no point of the table clear of the scenario's constraints "
+                         f"(the most clearance anywhere is {float(clearance.max()):.1f} px)")
 
 
 def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, scenario: Scenario, seeds: Sequence[int],
@@ -337,10 +348,10 @@ def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: st
     seeds = list(range(protocol.first_seed, protocol.first_seed + protocol.episodes))
     rows, episodes = [], {}
     params = {**METHOD_PARAMS, **(params or {})}
+    handlers = {m: None if m == "none" else pusht_handler(m, scenario, policy, params[m], margin_px) for m in methods}  # bad settings fail first
     for method in methods:
-        handler = None if method == "none" else pusht_handler(method, scenario, policy, params[method], margin_px)
         began = time.perf_counter()
-        episodes[method] = rollout_episodes(policy, handler, scenario, seeds, protocol.max_steps, success_coverage)
+        episodes[method] = rollout_episodes(policy, handlers[method], scenario, seeds, protocol.max_steps, success_coverage)
         row = {"obs": obs, "scenario": scenario_name, "method": method, **summarise(episodes[method]),
                "params_normalised": params[method], "margin_px": margin_px if method != "none" else 0.0,
                "seconds": time.perf_counter() - began, "protocol": asdict(protocol)}
