@@ -166,7 +166,9 @@ def test_k_greater_than_d_exact_when_constraints_are_blocked():
     v = torch.tensor([[-1.0, -2.0], [-1.0, 0.5]], dtype=F64)
     u = shaper(x, v)
     assert torch.allclose(u[0], torch.zeros(2, dtype=F64), atol=1e-14)  # both walls blocked
-    assert abs(u[1, 0].item()) <= 1e-14 and u[1, 1] > 0  # slides along the wall x = 0
+    # slides along the wall x = 0: the default β = −0.5 at full weight (w(0) = 1) halves M's tangential eigenvalue,
+    # so the tangential 0.5 becomes 1; the next wall (y = 0, d = 1) weighs e^{−κ} = e^{−20}, a 4e−10 change
+    assert abs(u[1, 0].item()) <= 1e-14 and u[1, 1].item() == pytest.approx(1.0, abs=1e-8)
 
 
 @pytest.mark.parametrize("margin, floor", [(1e-9, 0.0), (0.0, -1e-13)])
