@@ -348,7 +348,8 @@ def run_pusht(policy: StreamingFlowPolicy, scenario: Scenario, scenario_name: st
     seeds = list(range(protocol.first_seed, protocol.first_seed + protocol.episodes))
     rows, episodes = [], {}
     params = {**METHOD_PARAMS, **(params or {})}
-    handlers = {m: None if m == "none" else pusht_handler(m, scenario, policy, params[m], margin_px) for m in methods}  # bad settings fail first
+    # every handler before the first episode: a bad setting fails before any work
+    handlers = {m: None if m == "none" else pusht_handler(m, scenario, policy, params[m], margin_px) for m in methods}
     for method in methods:
         began = time.perf_counter()
         episodes[method] = rollout_episodes(policy, handlers[method], scenario, seeds, protocol.max_steps, success_coverage)
