@@ -40,6 +40,7 @@ from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
 from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields
 from casf.eval import stats
+from casf.fields import Union
 from casf.handler import ConstraintHandler
 from casf.methods import make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
@@ -238,7 +239,7 @@ def _check_margin_leaves_room(fields: Sequence, margin_px: float, spacing_px: fl
     """Refuse a margin that leaves no point of the table (on a grid of ``spacing_px``) clear of every field by it."""
     axis = torch.arange(0.0, TABLE_SIZE + spacing_px / 2, spacing_px, dtype=torch.float64)
     grid = torch.cartesian_prod(axis, axis)  # (G², 2) pixels
-    clearance = torch.stack([f(grid) for f in fields]).amin(dim=0)  # (G²,)
+    clearance = Union(fields)(grid)  # (G²,): min_k d_k
     if not float(clearance.max()) > margin_px:
         raise ValueError(f"margin {margin_px:g} px leaves no point of the table clear of the scenario's constraints "
                          f"(the most clearance anywhere is {float(clearance.max()):.1f} px)")
