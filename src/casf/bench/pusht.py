@@ -261,6 +261,7 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
     pixels rounds to ~1e−4 px, and one circle-and-bounds command of 50 episodes came out 1.2e−4 px inside.
     """
     fields = pixel_fields(scenario)
+    clearance = Union(fields) if fields else None  # min_k d_k of the commands
     envs = [PushTObstacleEnv(scenario) for _ in seeds]
     for env, seed in zip(envs, seeds):
         env.reset(seed=int(seed))
@@ -278,8 +279,8 @@ def rollout_episodes(policy: StreamingFlowPolicy, handler: ConstraintHandler | N
         for step in range(max_steps):
             action_t = policy.act(states, states[:, :2].double(), handler)
             action = action_t.numpy()
-            if fields:
-                clear = torch.stack([f(action_t) for f in fields]).amin(0).numpy()
+            if clearance is not None:
+                clear = clearance(action_t).numpy()
                 command_violations += (clear < 0) & ~done
                 command_clearance = np.where(done, command_clearance, np.minimum(command_clearance, clear))
             for i, env in enumerate(envs):
