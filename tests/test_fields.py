@@ -40,11 +40,19 @@ def make_fields(dim: int, seed: int):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_analytic_gradient_matches_autograd_and_is_unit(dim, seed):
     x = torch.randn(512, dim, generator=torch.Generator().manual_seed(seed + 10), dtype=F64) * 1.5
+    h = 1e-6
+    steps = h * torch.eye(dim, dtype=F64)  # (D, D): central differences along each axis
     for name, field in make_fields(dim, seed).items():
         d, g = field.distance_and_gradient(x)
         d_ag, g_ag = autograd_distance_and_gradient(field._distance, x)
         assert torch.allclose(d, d_ag), name
         assert torch.allclose(g, g_ag, atol=1e-9), name
+        # a check outside the field's own code paths (fields without an analytic gradient use autograd on both
+        # sides above): central differences of the values, away from the few points within h of a kink
+        g_fd = (field(x[:, None] + steps) - field(x[:, None] - steps)) / (2 * h)  # (B, D)
+        smooth = (g_fd.norm(dim=-1) - 1.0).abs() < 1e-4
+        assert smooth.float().mean() > 0.95, name
+        assert torch.allclose(g[smooth], g_fd[smooth], atol=1e-6), name
         assert torch.allclose(g.norm(dim=-1), torch.ones(512, dtype=F64), atol=1e-12), name
 
 
