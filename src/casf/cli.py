@@ -378,7 +378,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the detour copies' time constant, as a fraction of the demonstration's length")
     parser.add_argument("--displaced", action="store_true",
                         help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="draws the policies' initial weights, batches and training copies, and the perturbed starts "
+                             "(over seeds 0-2 the barrier's 9-shape mean has a std of 0.06; docs/experiments.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
