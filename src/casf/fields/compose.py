@@ -115,6 +115,11 @@ def _member_values(members: nn.ModuleList, x: Tensor) -> tuple[Tensor, Tensor]:
     return torch.stack([d for d, _ in parts], -1), torch.stack([g for _, g in parts], -2)
 
 
+def _member_distances(members: nn.ModuleList, x: Tensor) -> Tensor:
+    """Each member's distance alone, stacked: (..., n) — no gradients where only values are read."""
+    return torch.stack([m._distance(x) for m in members], -1)
+
+
 class Union(DistanceField):
     """Forbidden where any member is violated: d = min_i d_i, or the smooth minimum with ``smoothness`` s > 0.
 
@@ -151,7 +156,8 @@ class Union(DistanceField):
         return -s * torch.logsumexp(-d / s, dim=-1), (weights.unsqueeze(-1) * g).sum(-2)
 
     def _distance(self, x: Tensor) -> Tensor:
-        return self._distance_and_gradient(x)[0]
+        d = _member_distances(self.members, x)
+        return d.amin(-1) if self.smoothness == 0.0 else -self.smoothness * torch.logsumexp(-d / self.smoothness, dim=-1)
 
     def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:
         if self.stack is not None:
@@ -176,7 +182,7 @@ class Intersection(DistanceField):
         return -d_min, g_min
 
     def _distance(self, x: Tensor) -> Tensor:
-        return self._distance_and_gradient(x)[0]
+        return _member_distances(self.members, x).amax(-1)
 
 
 class Negation(DistanceField):
