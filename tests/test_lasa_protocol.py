@@ -106,7 +106,7 @@ def test_per_shape_tuning_never_picks_a_violating_setting():
 def test_bad_protocol_values_are_errors():
     with pytest.raises(ValueError, match="placement must be one of"):
         LasaProtocol(placement="random")
-    with pytest.raises(ValueError, match="starts must be >= 1"):
+    with pytest.raises(ValueError, match="starts must be >= 1, got 0"):
         LasaProtocol(starts=0)
 
 
@@ -126,3 +126,24 @@ def test_the_geometry_floor_presses_a_path_onto_the_boundary_and_keeps_the_rest(
     assert np.abs(clearance(pressed)[inside]).max() < 1e-9  # on the union's boundary, not inside either circle
     floor = masked_frechet(pressed, line, clearance)
     assert 0.05 < floor < masked_frechet(line + np.array([0.0, 0.35]), line, clearance)  # below a path lifted clear of it
+
+
+def test_an_ensemble_of_lasa_policies_trains_one_cached_policy_per_seed(tmp_path):
+    """--ensemble N: seeds seed … seed + N − 1, each cached where the single policy of that seed is."""
+    from dataclasses import replace
+
+    from casf.bench.lasa import lasa_config, shape_policy, trained_policy
+    from casf.policy import PolicyEnsemble
+
+    shape = load_lasa("Line")
+    tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8, seed=4)
+    protocol, config = LasaProtocol(detour_copies=0, ensemble=2), lasa_config(LasaProtocol(detour_copies=0), **tiny)
+    ensemble = shape_policy(shape, protocol, config, tmp_path, progress=False)
+    assert isinstance(ensemble, PolicyEnsemble) and [m.config.seed for m in ensemble.members] == [4, 5]
+    for member in ensemble.members:
+        single = trained_policy(shape, replace(protocol, ensemble=1), member.config, tmp_path, progress=False)  # from the cache
+        assert policy_cache_path(shape, protocol, member.config, tmp_path).is_file()
+        torch.testing.assert_close(dict(single.state_dict()), dict(member.state_dict()))
+    assert shape_policy(shape, replace(protocol, ensemble=1), config, tmp_path, progress=False).config.seed == 4
+    with pytest.raises(ValueError, match="ensemble must be >= 1, got 0"):
+        LasaProtocol(ensemble=0)

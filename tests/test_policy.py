@@ -5,6 +5,7 @@ import os
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -425,3 +426,40 @@ def test_resume_refuses_another_runs_state(tmp_path):
     with pytest.raises(ValueError, match="written with another config \\(lr: 0.003, not 0.001\\)"):
         train(tiny_config(steps=8, lr=1e-3), {"robot": "ur5e", "task": "saw"}, True)
     assert train(tiny_config(steps=8), {"robot": "ur5e", "task": "saw"}, True).steps == 8  # extended
+
+
+def test_an_ensemble_streams_the_euler_integration_of_its_members_mean_velocity():
+    """v̄ = ½ (v_0 + v_1), each member with its own normalisers; an ensemble of one is the member itself."""
+    from casf.policy import PolicyEnsemble
+
+    config = tiny_config(steps=20, steps_per_action=2, integrator="euler")
+    first, second = trained(config)[1].policy, trained(replace(config, seed=1))[1].policy
+    second.action_normalizer.lo += 0.05  # members may normalise differently: the mean is in physical units
+    obs, start = torch.tensor([[[0.1, 0.0], [0.13, 0.02]]]), torch.tensor([[0.13, 0.02]])
+    torch.testing.assert_close(PolicyEnsemble([first]).predict(obs, start), first.predict(obs, start), rtol=0, atol=0)
+    ensemble = PolicyEnsemble([first, second])
+    dt = 1.0 / ((config.pred_horizon - 1) * config.steps_per_action)
+    a, t, expected = start, 0.0, []
+    with torch.no_grad():
+        mean = lambda a, t: 0.5 * (first.velocity(a, t, first.obs_normalizer.normalize(obs))  # noqa: E731
+                                   + second.velocity(a, t, second.obs_normalizer.normalize(obs)))
+        for _ in range(config.action_horizon):
+            for _ in range(config.steps_per_action):
+                a, t = a + dt * mean(a, t), t + dt
+            expected.append(a)
+    streamed = ensemble.predict(obs, start)
+    torch.testing.assert_close(streamed, torch.stack(expected, 1), rtol=1e-6, atol=1e-7)
+    assert not torch.allclose(streamed, first.predict(obs, start), atol=1e-4)  # the second member moves it
+    ensemble.reset()
+    first_action = ensemble.act(obs[:, 1], start)  # the closed-loop controller on the same field (history: obs[:, 1] twice)
+    assert torch.equal(first_action, ensemble.predict(obs[:, [1, 1]], start)[:, 0])
+
+
+def test_an_ensemble_refuses_members_that_do_not_share_the_contract():
+    from casf.policy import PolicyEnsemble
+
+    with pytest.raises(ValueError, match="at least one member"):
+        PolicyEnsemble([])
+    members = [StreamingFlowPolicy(tiny_config()), StreamingFlowPolicy(tiny_config(action_horizon=4))]
+    with pytest.raises(ValueError, match="member 1 has action_horizon = 4, member 0 has 3"):
+        PolicyEnsemble(members)

@@ -218,7 +218,7 @@ def _lasa_setup(args):
     if args.action_horizon is not None:
         overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
-              "detour_decay")
+              "detour_decay", "ensemble")
     protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
     return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
@@ -381,6 +381,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0,
                         help="draws the policies' initial weights, batches and training copies, and the perturbed starts "
                              "(over seeds 0-2 the barrier's 9-shape mean has a std of 0.06; docs/experiments.md)")
+    parser.add_argument("--ensemble", type=int, default=1,
+                        help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
+                             "(N times the training; 3 lowered the barrier's mean over seeds 0-2 on two folds)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

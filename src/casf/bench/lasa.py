@@ -37,7 +37,7 @@ from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
 from casf.handler import ConstraintHandler
 from casf.methods import make_handler
-from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, save_policy, train_policy
+from casf.policy import FlowController, PolicyEnsemble, SFPConfig, StreamingFlowPolicy, load_policy, save_policy, train_policy
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
 DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
@@ -85,14 +85,16 @@ class LasaProtocol:
     detour_copies: int = 8  # per training demonstration, copies displaced N(0, detour_sigma²) at a random phase, coming back
     detour_sigma: float = 0.05  # chosen on the validation fold (train on demos 0–4, hold out 5)
     detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
+    ensemble: int = 1  # policies per shape, trained with seeds seed … seed + N − 1 and run as the mean of their fields
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"LASA {name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.starts < 1:
-            raise ValueError(f"starts must be >= 1, got {self.starts}")
+        for name in ("starts", "ensemble"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"LASA {name} must be >= 1, got {getattr(self, name)}")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
             raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
         if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
@@ -187,6 +189,14 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
     return result.policy
 
 
+def shape_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, progress: bool = True) -> FlowController:
+    """The policy a shape is evaluated with: :func:`trained_policy`, or with ``protocol.ensemble`` = N > 1 the
+    :class:`~casf.policy.PolicyEnsemble` of N of them trained with seeds ``config.seed`` … ``config.seed + N − 1``
+    (each cached as the single policy of its seed is)."""
+    members = [trained_policy(shape, protocol, replace(config, seed=config.seed + i), cache, progress) for i in range(protocol.ensemble)]
+    return members[0] if len(members) == 1 else PolicyEnsemble(members)
+
+
 def default_obstacles(shape: LasaShape, protocol: LasaProtocol) -> list[dict]:
     """One sphere of radius ``obstacle_radius``: on the test demonstration at half its arc length ("demo"), or at
     (−1 + 2 fx, 1 − 2 fy) with the prototype's fractions for the shape, (0.5, 0.5) for the rest ("prototype")."""
@@ -225,7 +235,7 @@ def load_scenario(path: str | Path) -> dict[str, list[dict]]:
     return scenario
 
 
-def rollout(policy: StreamingFlowPolicy, handler: ConstraintHandler | None, starts: Tensor, dt: float, steps: int,
+def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: Tensor, dt: float, steps: int,
             goal: Tensor, tolerance: float, observation: str = "position-velocity") -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
 
@@ -304,7 +314,7 @@ class ShapeRun:
     truth: np.ndarray
     shape: LasaShape
     specs: list[dict]
-    policy: StreamingFlowPolicy
+    policy: FlowController
     params: dict[str, dict]
 
 
@@ -352,7 +362,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         i = int(np.flatnonzero(~(inside > 0.0))[0])
         raise ValueError(f"{name}: start {i} ({starts[i, 0]:.3f}, {starts[i, 1]:.3f}) lies inside its obstacles "
                          f"(clearance {inside[i]:.3g}); move or shrink them")
-    policy = trained_policy(shape, protocol, config, cache, progress)
+    policy = shape_policy(shape, protocol, config, cache, progress)
     steps = int(round(protocol.budget_factor * len(truth)))
     run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
                                   protocol.observation).numpy()

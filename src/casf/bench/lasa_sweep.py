@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, rollout, trained_policy
+from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, rollout, shape_policy
 from casf.data.lasa import load_lasa
 from casf.eval.metrics import masked_frechet, max_penetration_depth
 from casf.fields.spec import field_from_spec
@@ -42,7 +42,7 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
     scores: dict[tuple[str, int], list[tuple[float, float]]] = {}
     for name in shapes:
         shape = load_lasa(name, protocol.downsample)
-        policy = trained_policy(shape, protocol, config, cache, progress)
+        policy = shape_policy(shape, protocol, config, cache, progress)
         obstacles = [field_from_spec(s) for s in default_obstacles(shape, protocol)]
         clearance = clearance_function(obstacles)
 

@@ -16,11 +16,12 @@ from casf.fields.spec import field_from_spec  # noqa: E402
 from casf.methods import make_handler  # noqa: E402
 from casf.plots.fields2d import draw_obstacles, draw_shaped_field  # noqa: E402
 from casf.plots.files import save_figure
-from casf.policy import StreamingFlowPolicy  # noqa: E402
+from casf.policy import FlowController  # noqa: E402
 
 
-def policy_field(policy: StreamingFlowPolicy, demos: list[Tensor], dt: float):
-    """x -> v_θ(x, t = 0 | h(x)) in physical units, h(x) = two copies of (x, ẋ_demo(x)), ẋ_demo from the nearest demo sample.
+def policy_field(policy: FlowController, demos: list[Tensor], dt: float):
+    """x -> v(x, t = 0 | h(x)) in physical units (a policy or an ensemble), h(x) = two copies of (x, ẋ_demo(x)),
+    ẋ_demo from the nearest demo sample.
 
     The policy's velocity depends on the history; the nearest demonstrated velocity makes
     a static picture of what the policy does at each point when it arrives as the demos did.
@@ -33,7 +34,7 @@ def policy_field(policy: StreamingFlowPolicy, demos: list[Tensor], dt: float):
         v_demo = velocities[torch.cdist(xf, points).argmin(-1)]
         obs = torch.cat([xf, v_demo], -1).unsqueeze(1).expand(-1, policy.config.obs_horizon, -1)
         with torch.no_grad():
-            return policy.velocity(xf, 0.0, policy.obs_normalizer.normalize(obs)).to(x)
+            return policy.plan_velocity(obs)(xf, 0.0).to(x)
 
     return nominal
 

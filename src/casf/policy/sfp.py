@@ -1,29 +1,18 @@
-"""The streaming flow policy: training loss, streaming integration, closed-loop receding-horizon control.
+"""The streaming flow policy: a history-conditioned velocity field v_θ(a, t | h), its training loss, its streaming control.
 
-Contract (T_o observations in, T_a of T_p actions out per replan)::
-
-    obs history  o_{i−T_o+1} … o_i      (B, T_o, O)
-    chunk        a_i a_{i+1} … a_{i+T_p−1} at flow time t = 0, 1/(T_p−1), …, 1    (B, T_p, D)
-    executed     a_{i+1} … a_{i+T_a}, streamed one by one as they are integrated
-
-Flow time is execution time: integrating ȧ = v_θ(a, t | h) from a(0) = the current
-action over t ∈ [0, T_a/(T_p−1)] produces the next T_a actions in order. A
-constraint handler shapes every evaluation: ȧ = handler(a, v_θ(a, t | h)), in
-the policy's physical (unnormalised) action units.
+v_θ is learned by conditional flow matching on the stabilising flow around each demonstrated
+chunk (:mod:`casf.policy.flows`); streaming, closed-loop, receding-horizon control on it is
+:class:`casf.policy.controller.FlowController` (the contract of horizons is written there).
 """
 
 from __future__ import annotations
-
-import time
-from collections.abc import Iterator
 
 import torch
 from torch import Tensor, nn
 
 from casf.checks import check_finite
-from casf.handler import ConstraintHandler, NoShaping
-from casf.integrators import MAX_SUBSTEPS, handler_euler, stepper
 from casf.policy.config import SFPConfig
+from casf.policy.controller import FlowController, Velocity
 from casf.policy.flows import stabilising_flow_sample
 from casf.policy.network import StateEncoder, VelocityNet
 from casf.policy.normalizer import MinMaxNormalizer
@@ -38,7 +27,7 @@ def default_encoder(config: SFPConfig) -> nn.Module:
     return StateEncoder(config.obs_dim, config.obs_horizon, config.hidden)
 
 
-class StreamingFlowPolicy(nn.Module):
+class StreamingFlowPolicy(FlowController):
     """A history-conditioned velocity field v_θ(a, t | h) learned by conditional flow matching.
 
     Interface: ``loss(batch)`` (also ``forward``), ``stream(obs, start)``,
@@ -50,8 +39,7 @@ class StreamingFlowPolicy(nn.Module):
     """
 
     def __init__(self, config: SFPConfig, encoder: nn.Module | None = None):
-        super().__init__()
-        self.config = config
+        super().__init__(config)
         c = config
         self.obs_normalizer = MinMaxNormalizer(c.obs_dim)
         self.action_normalizer = MinMaxNormalizer(c.action_dim)
@@ -59,10 +47,6 @@ class StreamingFlowPolicy(nn.Module):
             torch.manual_seed(c.seed)
             encoder = encoder if encoder is not None else default_encoder(c)
             self.net = VelocityNet(c.action_dim, c.hidden, c.depth, c.time_embed, c.time_scale, encoder)
-        self._history: list[Tensor] = []
-        self._plan: Iterator[Tensor] | None = None
-        self.max_substeps = MAX_SUBSTEPS  # per Euler step of the barrier (a run-time budget: lower it for a real-time loop)
-        self.substep_budget: float | None = None  # seconds of wall clock per streamed action for the barrier's sub-steps
 
     # ---- training ----
     @torch.no_grad()
@@ -133,75 +117,7 @@ class StreamingFlowPolicy(nn.Module):
         v_n = self.net.flow(self.action_normalizer.normalize(a_net), t_batch, features)
         return (self.action_normalizer.scale(a_net) * v_n).to(a.dtype)
 
-    def stream(
-        self,
-        obs: Tensor,
-        start: Tensor,
-        handler: ConstraintHandler | None = None,
-        horizon: int | None = None,
-    ) -> Iterator[Tensor]:
-        """Yield the next ``horizon`` (default T_a) actions (B, D), each as soon as it is integrated.
-
-        obs: (B, T_o, O) history, unnormalised; start: (B, D) the current action, a(0).
-        Every integrator evaluation is shaped by ``handler`` when given.
-        """
-        c = self.config
-        horizon = c.action_horizon if horizon is None else horizon
-        if not 1 <= horizon <= c.pred_horizon - 1:
-            raise ValueError(f"horizon must be in [1, {c.pred_horizon - 1}], got {horizon}")
-        if obs.ndim != 3 or tuple(obs.shape[1:]) != (c.obs_horizon, c.obs_dim):
-            raise ValueError(f"obs must have shape (B, {c.obs_horizon}, {c.obs_dim}), got {tuple(obs.shape)}")
-        if start.shape != (obs.shape[0], c.action_dim):
-            raise ValueError(f"start must have shape ({obs.shape[0]}, {c.action_dim}), got {tuple(start.shape)}")
-        check_finite(obs, "obs")
-        check_finite(start, "start")
-        return self._integrate(obs, start, handler, horizon)
-
-    @torch.no_grad()
-    def _integrate(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None, horizon: int) -> Iterator[Tensor]:
-        c = self.config
-        features = self._features(self.obs_normalizer.normalize(obs))  # once per plan (an image encoder: once, not per step)
-        step = stepper(c.integrator)
-        dt = 1.0 / ((c.pred_horizon - 1) * c.steps_per_action)
-
-        def nominal(a: Tensor, t: Tensor | float) -> Tensor:
-            return self._velocity(a, t, features)
-
-        def field(a: Tensor, t: float) -> Tensor:
-            v = nominal(a, t)
-            return v if handler is None else handler(a, v)
-
-        shaper = NoShaping() if handler is None else handler
-        a, t = start, 0.0
-        for _ in range(horizon):
-            deadline = None if self.substep_budget is None else time.perf_counter() + self.substep_budget
-            for _ in range(c.steps_per_action):
-                if c.integrator == "euler":  # the handler picks each sample's safe sub-steps
-                    a = handler_euler(nominal, shaper, a, t, dt, self.max_substeps, deadline)
-                else:
-                    a = step(field, a, t, dt)
-                t += dt
-            yield a
-
-    def predict(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None = None, horizon: int | None = None) -> Tensor:
-        """The streamed actions stacked: (B, horizon, D)."""
-        return torch.stack(list(self.stream(obs, start, handler, horizon)), dim=1)
-
-    def reset(self) -> None:
-        """Forget the observation history and the current plan (call at the start of an episode)."""
-        self._history, self._plan = [], None
-
-    def act(self, observation: Tensor, start: Tensor, handler: ConstraintHandler | None = None) -> Tensor:
-        """Closed-loop receding horizon, one control step: the next action (B, D).
-
-        Records the observation (B, O) (the first of an episode fills the history);
-        takes the next action of the current plan, integrated only now (streaming);
-        after T_a actions replans from ``start``, the measured current action.
-        """
-        self._history = (self._history or [observation] * self.config.obs_horizon)[1:] + [observation]
-        if self._plan is not None:
-            action = next(self._plan, None)
-            if action is not None:
-                return action
-        self._plan = self.stream(torch.stack(self._history, dim=1), start, handler)
-        return next(self._plan)
+    def plan_velocity(self, obs: Tensor) -> Velocity:
+        """:meth:`velocity` for one plan: the history obs (B, T_o, O), unnormalised, normalised and encoded once."""
+        features = self._features(self.obs_normalizer.normalize(obs))
+        return lambda a, t: self._velocity(a, t, features)
