@@ -22,6 +22,7 @@ from casf.cli import main
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
     (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
+    (["bench", "lasa", "--commanded-velocity", "1.5", "--quick"], "commanded_velocity must be in [0, 1], got 1.5"),
     (["bench", "lasa", "--action-horizon", "16", "--quick"], "action_horizon must be in [1, pred_horizon - 1 = 15], got 16"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
     (["bench", "pusht", "--policy", "p", "--first-seed", "-5"], "first_seed must be a non-negative integer"),

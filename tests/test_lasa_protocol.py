@@ -6,6 +6,8 @@ import torch
 
 from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
 from casf.data.lasa import detour_copies, load_lasa, start_offset_copies
+from casf.handler import ConstraintHandler
+from casf.policy import FlowController, SFPConfig
 
 
 @pytest.mark.parametrize("shape, fractions", [("Khamesh", (0.6, 0.5)), ("NShape", (0.25, 0.2)), ("Sshape", (0.35, 0.5)),
@@ -147,3 +149,57 @@ def test_an_ensemble_of_lasa_policies_trains_one_cached_policy_per_seed(tmp_path
     assert shape_policy(shape, replace(protocol, ensemble=1), config, tmp_path, progress=False).config.seed == 4
     with pytest.raises(ValueError, match="ensemble must be >= 1, got 0"):
         LasaProtocol(ensemble=0)
+
+
+class _Halving(ConstraintHandler):
+    """Executes half the commanded velocity: the executed and the commanded motion differ by 2x."""
+
+    def __init__(self):
+        super().__init__(None)
+
+    def _shape(self, x, v):
+        return 0.5 * v
+
+
+class _ConstantField(FlowController):
+    """v(a, t | h) = c everywhere; records the observations it is given."""
+
+    def __init__(self, c):
+        super().__init__(SFPConfig(obs_dim=4, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8))
+        self.c, self.seen = torch.tensor(c), []
+
+    def plan_velocity(self, obs):
+        return lambda a, t: self.c.expand_as(a)
+
+    def act(self, observation, start, handler=None):
+        self.seen.append(observation.clone())
+        return super().act(observation, start, handler)
+
+
+@pytest.mark.parametrize("blend", [0.0, 0.5, 1.0])
+def test_the_observed_velocity_blends_the_commanded_one_in(blend):
+    """ẋ_obs = (1 − λ)(x − x_prev)/dt + λ v/((T_p − 1) dt): under a handler that halves v, the observed speed is
+    (1 − λ) 0.5 + λ times the commanded one from the second step on; λ = 0 is the executed difference alone."""
+    from casf.bench.lasa import rollout
+
+    policy, dt = _ConstantField([1.5, -0.6]), 0.1
+    starts = torch.tensor([[0.0, 0.0], [0.3, -0.2]])
+    path = rollout(policy, _Halving(), starts, dt, 12, torch.tensor([9.0, 9.0]), 0.01, commanded=blend)
+    commanded = policy.c / ((policy.config.pred_horizon - 1) * dt)
+    torch.testing.assert_close(path[1] - path[0], 0.5 * commanded.expand(2, 2) * dt)  # the handler halves every step
+    seen = torch.stack(policy.seen)  # (steps, S, 4)
+    torch.testing.assert_close(seen[..., :2], path[:-1])
+    assert bool((seen[0, :, 2:] == 0).all())  # the first step: nothing executed, nothing commanded yet
+    torch.testing.assert_close(seen[1:, :, 2:], ((1.0 - blend) * 0.5 + blend) * commanded.expand(11, 2, 2))
+
+
+def test_the_commanded_velocity_is_a_rollout_setting_not_a_policy_one(tmp_path):
+    from casf.bench.lasa import lasa_config
+
+    shape, config = load_lasa("Line"), lasa_config()
+    assert policy_cache_path(shape, LasaProtocol(), config, tmp_path) == policy_cache_path(
+        shape, LasaProtocol(commanded_velocity=0.5), config, tmp_path)
+    with pytest.raises(ValueError, match=r"commanded_velocity must be in \[0, 1\], got 1.5"):
+        LasaProtocol(commanded_velocity=1.5)
+    with pytest.raises(ValueError, match="observation 'position' has none"):
+        LasaProtocol(commanded_velocity=0.5, observation="position")

@@ -218,7 +218,7 @@ def _lasa_setup(args):
     if args.action_horizon is not None:
         overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
-              "detour_decay", "ensemble")
+              "detour_decay", "ensemble", "commanded_velocity")
     protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
     return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
@@ -384,6 +384,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ensemble", type=int, default=1,
                         help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
                              "(N times the training; 3 lowered the barrier's mean over seeds 0-2 on two folds)")
+    parser.add_argument("--commanded-velocity", type=float, default=0.0, metavar="LAMBDA",
+                        help="observe the velocity as (1-LAMBDA) x the executed positions' difference + LAMBDA x the "
+                             "policy's commanded velocity before shaping (0-1; rollouts only, the cached policies stay)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -86,6 +86,7 @@ class LasaProtocol:
     detour_sigma: float = 0.05  # chosen on the validation fold (train on demos 0–4, hold out 5)
     detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
     ensemble: int = 1  # policies per shape, trained with seeds seed … seed + N − 1 and run as the mean of their fields
+    commanded_velocity: float = 0.0  # λ: the observed ẋ blends the policy's commanded velocity in (rollouts only, not training)
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
@@ -95,6 +96,10 @@ class LasaProtocol:
         for name in ("starts", "ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LASA {name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.commanded_velocity <= 1.0:
+            raise ValueError(f"LASA commanded_velocity must be in [0, 1], got {self.commanded_velocity}")
+        if self.commanded_velocity and self.observation == "position":
+            raise ValueError("LASA commanded_velocity blends the observed velocity; observation 'position' has none")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
             raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
         if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
@@ -236,19 +241,30 @@ def load_scenario(path: str | Path) -> dict[str, list[dict]]:
 
 
 def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: Tensor, dt: float, steps: int,
-            goal: Tensor, tolerance: float, observation: str = "position-velocity") -> Tensor:
+            goal: Tensor, tolerance: float, observation: str = "position-velocity", commanded: float = 0.0) -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
 
-    Each step observes (x, ẋ) with ẋ the backward difference of executed positions (or x
-    alone), and executes the policy's (shaped) next position; a rollout within ``tolerance``
-    of the goal stops there.
+    Each step observes (x, ẋ), or x alone, and executes the policy's (shaped) next position; a
+    rollout within ``tolerance`` of the goal stops there. The observed velocity blends the backward
+    difference of executed positions with what the policy commanded at its last step, before shaping:
+
+        ẋ_obs = (1 − λ) (x − x_prev)/dt + λ v(a, t | h)/((T_p − 1) dt),    λ = ``commanded`` ∈ [0, 1]
+
+    (v is per unit flow time; one step is 1/(T_p − 1) of it). With λ > 0 a shaped detour is seen
+    partly as the motion the policy meant, a history nearer the demonstrations it was trained on.
     """
+    if commanded and observation == "position":
+        raise ValueError("a commanded velocity blends the observed velocity; observation 'position' has none")
     policy.reset()
     pos, prev = starts.float(), starts.float()
     path = [pos]
+    scale = commanded / ((policy.config.pred_horizon - 1) * dt)
     with single_thread():
         for _ in range(steps):
-            action = policy.act(observe(pos, prev, dt, observation), pos, handler)
+            obs = observe(pos, prev, dt, observation)
+            if commanded and policy.commanded_velocity is not None:
+                obs = torch.cat([pos, (1.0 - commanded) * obs[..., 2:] + scale * policy.commanded_velocity.float()], dim=-1)
+            action = policy.act(obs, pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
             prev, pos = pos, done * pos + (1.0 - done) * action
             path.append(pos)
@@ -365,7 +381,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
     policy = shape_policy(shape, protocol, config, cache, progress)
     steps = int(round(protocol.budget_factor * len(truth)))
     run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
-                                  protocol.observation).numpy()
+                                  protocol.observation, protocol.commanded_velocity).numpy()
     paths = {"none": run(None)}
     evaluate = lambda p: _evaluate(p, paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)  # noqa: E731
     pressed = pressed_onto_boundary(paths["none"], obstacles)  # (T, S, 2)

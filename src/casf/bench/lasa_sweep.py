@@ -50,7 +50,7 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         goal = shape.demos[protocol.train_demos[0]][-1].float()
         steps = int(round(protocol.budget_factor * len(shape.demos[0])))
         run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
-                                      protocol.observation).numpy()
+                                      protocol.observation, protocol.commanded_velocity).numpy()
         unshaped = run(None)
         for method in methods:
             for index, params in enumerate(grid[method]):

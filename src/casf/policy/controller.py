@@ -42,6 +42,9 @@ class FlowController(nn.Module):
         self._plan: Iterator[Tensor] | None = None
         self.max_substeps = MAX_SUBSTEPS  # per Euler step of the barrier (a run-time budget: lower it for a real-time loop)
         self.substep_budget: float | None = None  # seconds of wall clock per streamed action for the barrier's sub-steps
+        # v(a, t | h) (B, D) at the last integration pass of the last streamed action: what the policy commanded
+        # there before any shaping, physical units per unit flow time (None before the first action)
+        self.commanded_velocity: Tensor | None = None
 
     def plan_velocity(self, obs: Tensor) -> Velocity:
         """The nominal field of one plan, (a (B, D), t) -> v(a, t | h) (B, D) in physical units; obs (B, T_o, O) unnormalised."""
@@ -74,9 +77,13 @@ class FlowController(nn.Module):
     @torch.no_grad()
     def _integrate(self, obs: Tensor, start: Tensor, handler: ConstraintHandler | None, horizon: int) -> Iterator[Tensor]:
         c = self.config
-        nominal = self.plan_velocity(obs)  # the history encoded once per plan (an image encoder: once, not per step)
+        velocity = self.plan_velocity(obs)  # the history encoded once per plan (an image encoder: once, not per step)
         step = stepper(c.integrator)
         dt = 1.0 / ((c.pred_horizon - 1) * c.steps_per_action)
+
+        def nominal(a: Tensor, t: Tensor | float) -> Tensor:
+            self.commanded_velocity = v = velocity(a, t)
+            return v
 
         def field(a: Tensor, t: float) -> Tensor:
             v = nominal(a, t)
@@ -100,7 +107,7 @@ class FlowController(nn.Module):
 
     def reset(self) -> None:
         """Forget the observation history and the current plan (call at the start of an episode)."""
-        self._history, self._plan = [], None
+        self._history, self._plan, self.commanded_velocity = [], None, None
 
     def act(self, observation: Tensor, start: Tensor, handler: ConstraintHandler | None = None) -> Tensor:
         """Closed-loop receding horizon, one control step: the next action (B, D).
