@@ -201,5 +201,4 @@ def test_the_commanded_velocity_is_a_rollout_setting_not_a_policy_one(tmp_path):
         shape, LasaProtocol(commanded_velocity=0.5), config, tmp_path)
     with pytest.raises(ValueError, match=r"commanded_velocity must be in \[0, 1\], got 1.5"):
         LasaProtocol(commanded_velocity=1.5)
-    with pytest.raises(ValueError, match="observation 'position' has none"):
-        LasaProtocol(commanded_velocity=0.5, observation="position")
+    assert LasaProtocol().commanded_velocity == 1.0 and LasaProtocol(observation="position").commanded_velocity == 1.0  # x alone: no ẋ to blend

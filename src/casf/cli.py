@@ -384,9 +384,10 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ensemble", type=int, default=1,
                         help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
                              "(N times the training; 3 lowered the barrier's mean over seeds 0-2 on two folds)")
-    parser.add_argument("--commanded-velocity", type=float, default=0.0, metavar="LAMBDA",
+    parser.add_argument("--commanded-velocity", type=float, default=1.0, metavar="LAMBDA",
                         help="observe the velocity as (1-LAMBDA) x the executed positions' difference + LAMBDA x the "
-                             "policy's commanded velocity before shaping (0-1; rollouts only, the cached policies stay)")
+                             "policy's own commanded velocity before shaping (default 1: what it commanded; 0: what the "
+                             "robot did, the rule before; rollouts only, the cached policies stay)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -8,7 +8,8 @@ demonstration 6 and from ``starts − 1`` seeded perturbations of it (σ = 0.05)
 circular obstacle of radius 0.3 — centred on demonstration 6 at half its arc length
 (``placement="demo"``, ours) or at the public prototype's fixed fractions of the
 workspace (``placement="prototype"``, the paper's) — or a scenario file; closed-loop
-rollouts for 1.2 × the demonstration's length, stopped at the goal. The robot is a point that reaches each commanded position.
+rollouts for 1.2 × the demonstration's length, stopped at the goal. The robot is a point that reaches each commanded position;
+the policy observes the measured position and the velocity it commanded (``commanded_velocity`` = λ = 1, :func:`rollout`).
 
 Method parameters: one rule for all shapes, chosen on the training demonstrations
 (``tuning="train"``, :data:`METHOD_PARAMS`), or per shape by the best masked F.D. of the
@@ -86,7 +87,8 @@ class LasaProtocol:
     detour_sigma: float = 0.05  # chosen on the validation fold (train on demos 0–4, hold out 5)
     detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
     ensemble: int = 1  # policies per shape, trained with seeds seed … seed + N − 1 and run as the mean of their fields
-    commanded_velocity: float = 0.0  # λ: the observed ẋ blends the policy's commanded velocity in (rollouts only, not training)
+    commanded_velocity: float = 1.0  # λ of :func:`rollout`: the observed ẋ is the commanded velocity (1) or the executed one (0);
+    # chosen on validation folds 5 and 4 over seeds 0–2 (docs/experiments.md, "LASA: observing the commanded velocity")
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
@@ -98,8 +100,6 @@ class LasaProtocol:
                 raise ValueError(f"LASA {name} must be >= 1, got {getattr(self, name)}")
         if not 0.0 <= self.commanded_velocity <= 1.0:
             raise ValueError(f"LASA commanded_velocity must be in [0, 1], got {self.commanded_velocity}")
-        if self.commanded_velocity and self.observation == "position":
-            raise ValueError("LASA commanded_velocity blends the observed velocity; observation 'position' has none")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
             raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
         if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
@@ -250,11 +250,9 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
 
         ẋ_obs = (1 − λ) (x − x_prev)/dt + λ v(a, t | h)/((T_p − 1) dt),    λ = ``commanded`` ∈ [0, 1]
 
-    (v is per unit flow time; one step is 1/(T_p − 1) of it). With λ > 0 a shaped detour is seen
-    partly as the motion the policy meant, a history nearer the demonstrations it was trained on.
+    (v is per unit flow time; one step is 1/(T_p − 1) of it; x alone observed: λ has no effect). With
+    λ > 0 a shaped detour is seen as the motion the policy meant, a history nearer the demonstrations.
     """
-    if commanded and observation == "position":
-        raise ValueError("a commanded velocity blends the observed velocity; observation 'position' has none")
     policy.reset()
     pos, prev = starts.float(), starts.float()
     path = [pos]
@@ -262,7 +260,7 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     with single_thread():
         for _ in range(steps):
             obs = observe(pos, prev, dt, observation)
-            if commanded and policy.commanded_velocity is not None:
+            if commanded and observation != "position" and policy.commanded_velocity is not None:
                 obs = torch.cat([pos, (1.0 - commanded) * obs[..., 2:] + scale * policy.commanded_velocity.float()], dim=-1)
             action = policy.act(obs, pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
