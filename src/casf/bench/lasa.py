@@ -109,14 +109,15 @@ class LasaProtocol:
 
 # One rule for all shapes, chosen by `casf bench lasa-sweep` on the training demonstrations (0–5) of the
 # 9 paper shapes: zero penetration on every training rollout, then the lowest mean masked Fréchet distance.
-# (With β = −0.3 in the grid, the directional barrier's choice moved from β = 0 (0.3465 on the training
-# rollouts) to β = −0.3 (0.3278); the barrier's stayed, its β = −0.3 settings 0.266–0.29 against 0.2405.)
+# Swept with the default policies (detour copies) observing the commanded velocity: the CBF-QP's γ moved from
+# 5 to 20 and the barrier's (κ, β) from (20, 0) to (50, −0.3) (training rollouts 0.1686 against 0.2044 for the
+# old setting); casf and the directional barrier stayed (docs/experiments.md, "LASA: the rule, swept again").
 METHOD_PARAMS: dict[str, dict] = {
     "none": {},
     "projection": {"margin": 0.0},
-    "cbf": {"gamma": 5.0},
+    "cbf": {"gamma": 20.0},
     "casf": {"kappa": 50.0, "alpha": 20.0, "beta": 0.0},
-    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": 0.0, "margin": FLOAT32_MARGIN},
+    "casf-barrier": {"kappa": 50.0, "alpha": 0.1, "beta": -0.3, "margin": FLOAT32_MARGIN},
     "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": -0.3, "margin": FLOAT32_MARGIN},
 }
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from casf.bench.lasa import METHOD_PARAMS as LASA_RULE
+from casf.bench.lasa import FLOAT32_MARGIN
 from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
 from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields
@@ -50,8 +50,17 @@ IMAGE_FEATURES = 2 + 3 * 96 * 96  # per step: agent x, y, then the 96 × 96 × 3
 STATE_FEATURES = 6  # per step: agent x, y, block x, y, cos θ, sin θ (:func:`state_features`)
 RAW_STATE = 5  # per step: agent x, y, block x, y, θ — the observation of policies trained before the angle encoding
 # In normalised action units (the policy's [−1, 1] frame), converted to pixels by :func:`pixel_params`: the one
-# rule `casf bench lasa-sweep` chose on LASA's training demonstrations — never on PushT's test seeds.
-METHOD_PARAMS: dict[str, dict] = LASA_RULE
+# rule `casf bench lasa-sweep` chose on LASA's training demonstrations with the policies of the time (no detour
+# copies, the executed velocity observed) — never on PushT's test seeds. Every PushT number was measured with it;
+# LASA's own rule has since been swept again (casf.bench.lasa.METHOD_PARAMS).
+METHOD_PARAMS: dict[str, dict] = {
+    "none": {},
+    "projection": {"margin": 0.0},
+    "cbf": {"gamma": 5.0},
+    "casf": {"kappa": 50.0, "alpha": 20.0, "beta": 0.0},
+    "casf-barrier": {"kappa": 20.0, "alpha": 0.1, "beta": 0.0, "margin": FLOAT32_MARGIN},
+    "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": -0.3, "margin": FLOAT32_MARGIN},
+}
 SCALES = {"kappa": -2, "margin": 1}  # the power of s each parameter carries (barrier α0 handled below)
 
 
