@@ -141,11 +141,19 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     return SFPConfig(**{**base, **overrides})
 
 
-def observe(positions: Tensor, previous: Tensor, dt: float, observation: str) -> Tensor:
-    """One observation per row: [x, (x − x_prev)/dt] or x; positions, previous (..., 2)."""
+def observe(positions: Tensor, previous: Tensor, dt: float, observation: str, commanded: Tensor | None = None,
+            blend: float = 0.0) -> Tensor:
+    """One observation per row: [x, ẋ] or x; positions, previous (..., 2).
+
+    ẋ = (x − x_prev)/dt, or with a commanded velocity ẋ_cmd (..., 2) (per second) (1 − λ)(x − x_prev)/dt + λ ẋ_cmd,
+    λ = ``blend``.
+    """
     if observation == "position":
         return positions
-    return torch.cat([positions, (positions - previous) / dt], dim=-1)
+    velocity = (positions - previous) / dt
+    if commanded is not None and blend:
+        velocity = (1.0 - blend) * velocity + blend * commanded
+    return torch.cat([positions, velocity], dim=-1)
 
 
 def observe_path(positions: Tensor, dt: float, observation: str) -> Tensor:
@@ -257,13 +265,12 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     policy.reset()
     pos, prev = starts.float(), starts.float()
     path = [pos]
-    scale = commanded / ((policy.config.pred_horizon - 1) * dt)
+    per_second = 1.0 / ((policy.config.pred_horizon - 1) * dt)  # v is per unit flow time
     with single_thread():
         for _ in range(steps):
-            obs = observe(pos, prev, dt, observation)
-            if commanded and observation != "position" and policy.commanded_velocity is not None:
-                obs = torch.cat([pos, (1.0 - commanded) * obs[..., 2:] + scale * policy.commanded_velocity.float()], dim=-1)
-            action = policy.act(obs, pos, handler)
+            v = policy.commanded_velocity
+            action = policy.act(observe(pos, prev, dt, observation, None if v is None else per_second * v.float(), commanded),
+                                pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
             prev, pos = pos, done * pos + (1.0 - done) * action
             path.append(pos)

@@ -120,6 +120,11 @@ def _member_distances(members: nn.ModuleList, x: Tensor) -> Tensor:
     return torch.stack([m._distance(x) for m in members], -1)
 
 
+def _smooth_min(d: Tensor, s: float) -> Tensor:
+    """−s log Σ_i exp(−d_i / s) over the last axis: (..., n) -> (...)."""
+    return -s * torch.logsumexp(-d / s, dim=-1)
+
+
 class Union(DistanceField):
     """Forbidden where any member is violated: d = min_i d_i, or the smooth minimum with ``smoothness`` s > 0.
 
@@ -153,11 +158,11 @@ class Union(DistanceField):
             return nearest_component(d, g)
         s = self.smoothness
         weights = torch.softmax(-d / s, dim=-1)
-        return -s * torch.logsumexp(-d / s, dim=-1), (weights.unsqueeze(-1) * g).sum(-2)
+        return _smooth_min(d, s), (weights.unsqueeze(-1) * g).sum(-2)
 
     def _distance(self, x: Tensor) -> Tensor:
         d = _member_distances(self.members, x)
-        return d.amin(-1) if self.smoothness == 0.0 else -self.smoothness * torch.logsumexp(-d / self.smoothness, dim=-1)
+        return d.amin(-1) if self.smoothness == 0.0 else _smooth_min(d, self.smoothness)
 
     def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:
         if self.stack is not None:
