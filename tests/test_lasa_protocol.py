@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from casf.bench.lasa import PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
+from casf.bench.lasa import METHOD_PARAMS, PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
 from casf.data.lasa import detour_copies, load_lasa, start_offset_copies
 from casf.handler import ConstraintHandler
 from casf.policy import FlowController, SFPConfig
@@ -202,3 +202,11 @@ def test_the_commanded_velocity_is_a_rollout_setting_not_a_policy_one(tmp_path):
     with pytest.raises(ValueError, match=r"commanded_velocity must be in \[0, 1\], got 1.5"):
         LasaProtocol(commanded_velocity=1.5)
     assert LasaProtocol().commanded_velocity == 1.0 and LasaProtocol(observation="position").commanded_velocity == 1.0  # x alone: no ẋ to blend
+
+
+def test_barrier_grids_vary_alpha0_at_the_rule():
+    for method in ("casf-barrier", "casf-directional"):
+        grid = TUNING_GRIDS[method]
+        assert len(grid) == 6 and METHOD_PARAMS[method] in grid  # the rule is one of the settings tuned over
+        assert all({**g, "alpha": METHOD_PARAMS[method]["alpha"]} == METHOD_PARAMS[method] for g in grid)
+        assert len({g["alpha"] for g in grid}) == 6

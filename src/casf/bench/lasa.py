@@ -55,13 +55,6 @@ PROTOTYPE_FRACTIONS = {
     **{s: (0.3, 0.75) for s in ("Saeghe", "Snake", "heee")},
     "Trapezoid": (0.3, 0.15), "BendedLine": (0.15, 0.15), "DoubleBendedLine": (0.15, 0.75),
 }
-# The grids of per-shape tuning: the prototype's for CBF γ and CASF α, six values of α0 for the barrier schedules.
-TUNING_GRIDS = {
-    "cbf": [{"gamma": g} for g in (0.5, 1.0, 5.0, 10.0, 20.0, 50.0)],
-    "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
-    "casf-barrier": [{"kappa": 20.0, "alpha": a, "beta": 0.0, "margin": FLOAT32_MARGIN} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
-    "casf-directional": [{"kappa": 50.0, "alpha": a, "beta": 0.0, "margin": FLOAT32_MARGIN} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)],
-}
 
 
 @dataclass(frozen=True)
@@ -119,6 +112,14 @@ METHOD_PARAMS: dict[str, dict] = {
     "casf": {"kappa": 50.0, "alpha": 20.0, "beta": 0.0},
     "casf-barrier": {"kappa": 50.0, "alpha": 0.1, "beta": -0.3, "margin": FLOAT32_MARGIN},
     "casf-directional": {"kappa": 50.0, "alpha": 0.05, "beta": -0.3, "margin": FLOAT32_MARGIN},
+}
+
+# The grids of per-shape tuning: the prototype's for CBF γ and CASF α; for the barrier schedules six values of α0 at
+# the rule's κ and β (docs/experiments.md, "LASA: the barrier's grid under the paper's protocol").
+TUNING_GRIDS = {
+    "cbf": [{"gamma": g} for g in (0.5, 1.0, 5.0, 10.0, 20.0, 50.0)],
+    "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
+    **{m: [{**METHOD_PARAMS[m], "alpha": a} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)] for m in ("casf-barrier", "casf-directional")},
 }
 
 
