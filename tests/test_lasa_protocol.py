@@ -65,7 +65,7 @@ def test_copies_enter_the_policy_cache_key_only_when_used(tmp_path):
     """Without copies the key is the one policies had before copies existed; an unused σ changes nothing."""
     from casf.bench.lasa import lasa_config
 
-    shape, config = load_lasa("Line"), lasa_config()
+    shape, config = load_lasa("Line"), lasa_config(LasaProtocol(ensemble=1))  # the single policy of 2,000 steps
     plain = policy_cache_path(shape, LasaProtocol(detour_copies=0), config, tmp_path)
     assert plain.parent.name == "Line-f8c5ab4e10a5"  # the key of the policies cached before any copies
     assert plain == policy_cache_path(shape, LasaProtocol(detour_copies=0, start_sigma=0.5, detour_sigma=0.5, detour_decay=0.3),
@@ -210,3 +210,15 @@ def test_barrier_grids_vary_alpha0_at_the_rule():
         assert len(grid) == 6 and METHOD_PARAMS[method] in grid  # the rule is one of the settings tuned over
         assert all({**g, "alpha": METHOD_PARAMS[method]["alpha"]} == METHOD_PARAMS[method] for g in grid)
         assert len({g["alpha"] for g in grid}) == 6
+
+
+def test_an_ensemble_splits_one_policys_training():
+    from casf.bench.lasa import ENSEMBLE_STEPS, SINGLE_POLICY_STEPS, lasa_config
+    from casf.cli import _lasa_setup, build_parser
+
+    assert LasaProtocol().ensemble == 3 and lasa_config().steps == 700 == ENSEMBLE_STEPS // 3
+    assert lasa_config(LasaProtocol(ensemble=1)).steps == SINGLE_POLICY_STEPS  # the single policy of earlier tables
+    assert lasa_config(LasaProtocol(ensemble=4)).steps == 525 and lasa_config(LasaProtocol(ensemble=2), steps=9).steps == 9
+    setup = lambda *a: _lasa_setup(build_parser().parse_args(["bench", "lasa", *a]))[:2]  # noqa: E731
+    assert [(p.ensemble, c.steps) for p, c in (setup(), setup("--ensemble", "1"), setup("--quick"), setup("--quick", "--ensemble", "2"))] == [
+        (3, 700), (1, 2000), (1, 300), (2, 300)]

@@ -219,7 +219,10 @@ def _lasa_setup(args):
         overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
               "detour_decay", "ensemble", "commanded_velocity")
-    protocol = LasaProtocol(**{k: getattr(args, k) for k in chosen if hasattr(args, k)})
+    values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}
+    if args.quick:
+        values.setdefault("ensemble", 1)  # a smoke test trains one small policy
+    protocol = LasaProtocol(**values)
     return protocol, lasa_config(protocol, displaced=args.displaced, **overrides), Path(args.cache)
 
 
@@ -358,8 +361,8 @@ def cmd_demo(args) -> None:
 def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache", default=os.environ.get("CASF_CACHE", "casf-cache"),
                         help="trained policies are cached here (default $CASF_CACHE or ./casf-cache)")
-    parser.add_argument("--quick", action="store_true", help="a small policy trained for 300 steps (smoke test)")
-    parser.add_argument("--train-steps", type=int, help="override the training steps")
+    parser.add_argument("--quick", action="store_true", help="one small policy trained for 300 steps (smoke test)")
+    parser.add_argument("--train-steps", type=int, help="override the training steps (of each member of an ensemble)")
     parser.add_argument("--gain", type=float, default=None, help="override the flow gain k")
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
@@ -381,9 +384,10 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0,
                         help="draws the policies' initial weights, batches and training copies, and the perturbed starts "
                              "(over seeds 0-2 the barrier's 9-shape mean has a std of 0.06; docs/experiments.md)")
-    parser.add_argument("--ensemble", type=int, default=1,
+    parser.add_argument("--ensemble", type=int, default=None,
                         help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
-                             "(N times the training; 3 lowered the barrier's mean over seeds 0-2 on two folds)")
+                             "for 2100/N steps each, the training time of one policy (default 3; 1 with --quick; 1: one "
+                             "policy of 2000 steps, the tables before the ensemble)")
     parser.add_argument("--commanded-velocity", type=float, default=1.0, metavar="LAMBDA",
                         help="observe the velocity as (1-LAMBDA) x the executed positions' difference + LAMBDA x the "
                              "policy's own commanded velocity before shaping (default 1: what it commanded; 0: what the "

@@ -1,9 +1,11 @@
-"""LASA with obstacles: one streaming flow policy per shape, every constraint handler, the paper's Table II.
+"""LASA with obstacles: streaming flow policies per shape, every constraint handler, the paper's Table II.
 
 Protocol (REFERENCE §4): positions min–max normalised per shape to [−1, 1], every
 10th sample kept (101 per demonstration, Δt = 10 × the LASA time step); train on
 demonstrations 0–5 and on ``detour_copies`` copies of each that are pushed off it at a
-random phase and come back (:func:`casf.data.lasa.detour_copies`), test from the start of
+random phase and come back (:func:`casf.data.lasa.detour_copies`) — three policies per shape
+(``ensemble``), run as the mean of their velocity fields, each trained a third as long as one
+policy would be —, test from the start of
 demonstration 6 and from ``starts − 1`` seeded perturbations of it (σ = 0.05); one
 circular obstacle of radius 0.3 — centred on demonstration 6 at half its arc length
 (``placement="demo"``, ours) or at the public prototype's fixed fractions of the
@@ -22,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import json
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -42,6 +45,8 @@ from casf.policy import FlowController, PolicyEnsemble, SFPConfig, StreamingFlow
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
 DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
+SINGLE_POLICY_STEPS = 2000  # the training steps of a single policy (ensemble = 1)
+ENSEMBLE_STEPS = 2100  # an ensemble's training steps, split between its members: 700 each for the default 3
 # The policies run in float32, where a distance of order 1 rounds to ~1e-7: the barrier keeps this clearance so
 # that "never inside" holds in the metrics' float64 too (a rollout measured −3.4e−8 without it).
 FLOAT32_MARGIN = 1e-6
@@ -79,7 +84,9 @@ class LasaProtocol:
     detour_copies: int = 8  # per training demonstration, copies displaced N(0, detour_sigma²) at a random phase, coming back
     detour_sigma: float = 0.05  # chosen on the validation fold (train on demos 0–4, hold out 5)
     detour_decay: float = 0.1  # the offset's time constant as a fraction of the demonstration's length
-    ensemble: int = 1  # policies per shape, trained with seeds seed … seed + N − 1 and run as the mean of their fields
+    ensemble: int = 3  # policies per shape, trained with seeds seed … seed + N − 1 and run as the mean of their fields,
+    # splitting ENSEMBLE_STEPS between them; chosen on validation folds 5 and 4 (docs/experiments.md, "LASA: an ensemble
+    # at the training budget of one policy")
     commanded_velocity: float = 1.0  # λ of :func:`rollout`: the observed ẋ is the commanded velocity (1) or the executed one (0);
     # chosen on validation folds 5 and 4 over seeds 0–2 (docs/experiments.md, "LASA: observing the commanded velocity")
 
@@ -124,7 +131,9 @@ TUNING_GRIDS = {
 
 
 def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:
-    """The default SFP for one LASA shape: obs = (x, ẋ) (or x) × 2, chunks of 16 positions, 8 executed.
+    """The default SFP for one LASA shape: obs = (x, ẋ) (or x) × 2, chunks of 16 positions, 8 executed; trained for
+    SINGLE_POLICY_STEPS, or as one of ``protocol.ensemble`` = N > 1 members for ⌈ENSEMBLE_STEPS / N⌉ (the training
+    time of one policy).
 
     The 8 executed actions per plan (T_a, ``--action-horizon``) stay: 13 looked better on one
     validation fold and not on a second one nor on the test fold (docs/experiments.md, "LASA: the
@@ -136,8 +145,9 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     ≤ 0.1 on 1 of 9 shapes instead of 4; barrier masked F.D. 0.944 instead of 0.421), so it is off.
     """
     protocol = protocol or LasaProtocol()
+    member_steps = SINGLE_POLICY_STEPS if protocol.ensemble == 1 else math.ceil(ENSEMBLE_STEPS / protocol.ensemble)
     base = dict(obs_dim=2 if protocol.observation == "position" else 4, action_dim=2, obs_horizon=2, pred_horizon=16,
-                action_horizon=8, hidden=256, depth=3, steps=2000, batch_size=256, lr=1e-3, warmup_steps=100,
+                action_horizon=8, hidden=256, depth=3, steps=member_steps, batch_size=256, lr=1e-3, warmup_steps=100,
                 displaced_obs=(0, 1) if displaced else (), sigma0=DISPLACED_SIGMA0 if displaced else 0.05)
     return SFPConfig(**{**base, **overrides})
 
