@@ -382,8 +382,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--displaced", action="store_true",
                         help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
     parser.add_argument("--seed", type=int, default=0,
-                        help="draws the policies' initial weights, batches and training copies, and the perturbed starts "
-                             "(over seeds 0-2 the barrier's 9-shape mean has a std of 0.06; docs/experiments.md)")
+                        help="draws the policies' initial weights, batches and training copies, and the perturbed starts; "
+                             "an ensemble's members take seed ... seed+N-1 (the barrier's 9-shape mean over draws 0, 3, 6 "
+                             "has a std of 0.005, one policy's over seeds 0-2 0.026; docs/experiments.md)")
     parser.add_argument("--ensemble", type=int, default=None,
                         help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
                              "for 2100/N steps each, the training time of one policy (default 3; 1 with --quick; 1: one "
