@@ -4,7 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from casf.bench.lasa import METHOD_PARAMS, PROTOTYPE_FRACTIONS, TUNING_GRIDS, LasaProtocol, _tune, default_obstacles, perturbed_starts, policy_cache_path
+from casf.bench.lasa import (
+    METHOD_PARAMS,
+    PROTOTYPE_FRACTIONS,
+    TUNING_GRIDS,
+    LasaProtocol,
+    _tune,
+    default_obstacles,
+    perturbed_starts,
+    policy_cache_path,
+)
 from casf.data.lasa import detour_copies, load_lasa, start_offset_copies
 from casf.handler import ConstraintHandler
 from casf.policy import FlowController, SFPConfig
