@@ -219,7 +219,7 @@ def _lasa_setup(args):
         overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
               "detour_decay", "ensemble", "commanded_velocity")
-    values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}
+    values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}  # unset: LasaProtocol's default
     if args.quick:
         values.setdefault("ensemble", 1)  # a smoke test trains one small policy
     protocol = LasaProtocol(**values)
@@ -367,18 +367,18 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
                         help="override the actions executed per plan, T_a (default 8 of the 16 planned)")
-    parser.add_argument("--observation", choices=("position-velocity", "position"), default="position-velocity",
-                        help="what the policy observes per step")
-    parser.add_argument("--start-copies", type=int, default=0,
-                        help="train also on N copies of each demonstration whose start is displaced by N(0, σ²), the "
+    parser.add_argument("--observation", choices=("position-velocity", "position"),
+                        help="what the policy observes per step (default position-velocity)")
+    parser.add_argument("--start-copies", type=int,
+                        help="train also on N (default 0) copies of each demonstration whose start is displaced by N(0, σ²), the "
                              "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")
-    parser.add_argument("--start-sigma", type=float, default=0.1, help="σ of --start-copies (normalised units)")
-    parser.add_argument("--detour-copies", type=int, default=8,
-                        help="train also on N copies of each demonstration displaced by N(0, σ²) at a random phase, the "
+    parser.add_argument("--start-sigma", type=float, help="σ of --start-copies (normalised units, default 0.1)")
+    parser.add_argument("--detour-copies", type=int,
+                        help="train also on N (default 8) copies of each demonstration displaced by N(0, σ²) at a random phase, the "
                              "offset decaying back to the demonstration (teaches the return after a detour; 0: none)")
-    parser.add_argument("--detour-sigma", type=float, default=0.05, help="σ of --detour-copies (normalised units)")
-    parser.add_argument("--detour-decay", type=float, default=0.1,
-                        help="the detour copies' time constant, as a fraction of the demonstration's length")
+    parser.add_argument("--detour-sigma", type=float, help="σ of --detour-copies (normalised units, default 0.05)")
+    parser.add_argument("--detour-decay", type=float,
+                        help="the detour copies' time constant, as a fraction of the demonstration's length (default 0.1)")
     parser.add_argument("--displaced", action="store_true",
                         help="train with displaced observations (SFPConfig.displaced_obs; measured worse on LASA)")
     parser.add_argument("--seed", type=int, default=0,
@@ -389,7 +389,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the mean velocity field of N policies per shape, trained with seeds seed ... seed+N-1 "
                              "for 2100/N steps each, the training time of one policy (default 3; 1 with --quick; 1: one "
                              "policy of 2000 steps, the tables before the ensemble)")
-    parser.add_argument("--commanded-velocity", type=float, default=1.0, metavar="LAMBDA",
+    parser.add_argument("--commanded-velocity", type=float, metavar="LAMBDA",
                         help="observe the velocity as (1-LAMBDA) x the executed positions' difference + LAMBDA x the "
                              "policy's own commanded velocity before shaping (default 1: what it commanded; 0: what the "
                              "robot did, the rule before; rollouts only, the cached policies stay)")
@@ -481,11 +481,11 @@ def build_parser() -> argparse.ArgumentParser:
     lasa.add_argument("--plots", help="write one figure per shape into this folder")
     lasa.add_argument("--trajectories", help="save every rollout and the ground truth to this .npz")
     lasa.add_argument("--leave-one-out", action="store_true", help="7 folds per shape, each demo held out once")
-    lasa.add_argument("--placement", choices=("demo", "prototype"), default="demo",
-                      help="demo: obstacle on the test demo (ours); prototype: the paper's fixed workspace fractions")
-    lasa.add_argument("--tuning", choices=("train", "per-shape"), default="train",
-                      help="train: one rule from the training demos; per-shape: best setting on the test rollouts (test-set tuning)")
-    lasa.add_argument("--starts", type=int, default=10, help="rollouts per shape: the test start and seeded perturbations (0.05)")
+    lasa.add_argument("--placement", choices=("demo", "prototype"),
+                      help="demo (default): obstacle on the test demo (ours); prototype: the paper's fixed workspace fractions")
+    lasa.add_argument("--tuning", choices=("train", "per-shape"),
+                      help="train (default): one rule from the training demos; per-shape: best setting on the test rollouts (test-set tuning)")
+    lasa.add_argument("--starts", type=int, help="rollouts per shape: the test start and seeded perturbations (0.05); default 10")
     add_lasa_arguments(lasa)
     lasa.set_defaults(func=cmd_bench_lasa)
 
