@@ -231,3 +231,62 @@ def test_an_ensemble_splits_one_policys_training():
     setup = lambda *a: _lasa_setup(build_parser().parse_args(["bench", "lasa", *a]))[:2]  # noqa: E731
     assert [(p.ensemble, c.steps) for p, c in (setup(), setup("--ensemble", "1"), setup("--quick"), setup("--quick", "--ensemble", "2"))] == [
         (3, 700), (1, 2000), (1, 300), (2, 300)]
+
+
+def test_observing_the_start_detours_every_path_and_keeps_its_start():
+    """position-velocity-start: the detour copies are made of the start copies too, each observing the start of the
+    path it left; without the start observed only the demonstrations are detoured (the paths of before)."""
+    from casf.bench.lasa import observe_path, training_paths
+
+    shape = load_lasa("Sshape")
+    seen = LasaProtocol(train_demos=(0, 1), observation="position-velocity-start", start_copies=2, detour_copies=3)
+    paths, starts = training_paths(shape, seen, 0)
+    bases = 2 + 2 * 2
+    assert len(paths) == len(starts) == bases + 3 * bases
+    for j in range(bases, len(paths)):  # a detour copy comes back to its base path, whose start it keeps
+        base = paths[(j - bases) // 3]
+        assert torch.equal(starts[j], base[0])
+        offset = paths[j] - base[len(base) - len(paths[j]):]
+        k = torch.arange(len(offset), dtype=offset.dtype)[:, None]
+        torch.testing.assert_close(offset, torch.exp(-k / (0.1 * len(base))) * offset[0])
+    obs = observe_path(paths[-1], shape.dt, seen.observation, starts[-1])  # (T, 6)
+    assert obs.shape == (len(paths[-1]), 6) and bool((obs[:, 4:] == starts[-1].float()).all())
+    torch.testing.assert_close(obs[:, :4], observe_path(paths[-1], shape.dt, "position-velocity"))
+    unseen, _ = training_paths(shape, LasaProtocol(train_demos=(0, 1), start_copies=2, detour_copies=3), 0)
+    assert len(unseen) == bases + 3 * 2 and all(torch.equal(a, b) for a, b in zip(unseen, paths[:bases]))
+    with pytest.raises(ValueError, match="needs start_copies >= 1"):
+        LasaProtocol(observation="position-velocity-start")
+
+
+def test_a_rollout_observes_its_own_start():
+    from casf.bench.lasa import rollout
+
+    policy = _ConstantField([1.5, -0.6])
+    policy.config = SFPConfig(obs_dim=6, action_dim=2, obs_horizon=2, pred_horizon=16, action_horizon=8)
+    starts = torch.tensor([[0.0, 0.0], [0.3, -0.2]])
+    path = rollout(policy, None, starts, 0.1, 5, torch.tensor([9.0, 9.0]), 0.01, "position-velocity-start", commanded=1.0)
+    seen = torch.stack(policy.seen)  # (steps, S, 6)
+    torch.testing.assert_close(seen[..., :2], path[:-1])
+    assert bool((seen[..., 4:] == starts).all())
+
+
+def test_the_command_line_offers_every_observation():
+    from casf.bench.lasa import OBSERVATIONS, lasa_config
+    from casf.cli import build_parser
+
+    (action,) = [a for a in build_parser()._subparsers._group_actions[0].choices["bench"]._subparsers._group_actions[0]
+                 .choices["lasa"]._actions if a.dest == "observation"]
+    assert tuple(action.choices) == OBSERVATIONS
+    assert [lasa_config(LasaProtocol(observation=o, start_copies=1)).obs_dim for o in OBSERVATIONS] == [4, 2, 6]
+
+
+@pytest.mark.parametrize("observation", ["position-velocity", "position", "position-velocity-start"])
+def test_the_shape_figure_draws_the_field_of_every_observation(tmp_path, observation):
+    from casf.bench.lasa import lasa_config, run_shape
+    from casf.plots.lasa_figure import plot_lasa_shape
+
+    protocol = LasaProtocol(observation=observation, start_copies=1, detour_copies=1, starts=2, ensemble=1, budget_factor=0.2)
+    tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8)
+    run = run_shape("Line", ["none", "casf-barrier"], protocol, lasa_config(protocol, **tiny), tmp_path, progress=False)
+    assert run.observation == observation and torch.equal(run.starts[0], load_lasa("Line").demos[6][0].float())
+    assert plot_lasa_shape(run, tmp_path / "line.png", resolution=6).stat().st_size > 0

@@ -367,8 +367,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
                         help="override the actions executed per plan, T_a (default 8 of the 16 planned)")
-    parser.add_argument("--observation", choices=("position-velocity", "position"),
-                        help="what the policy observes per step (default position-velocity)")
+    parser.add_argument("--observation", choices=("position-velocity", "position", "position-velocity-start"),
+                        help="what the policy observes per step (default position-velocity; position-velocity-start adds "
+                             "the episode's start, needs --start-copies, and tracks a new start better)")
     parser.add_argument("--start-copies", type=int,
                         help="train also on N (default 0) copies of each demonstration whose start is displaced by N(0, σ²), the "
                              "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")

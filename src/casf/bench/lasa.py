@@ -50,7 +50,8 @@ ENSEMBLE_STEPS = 2100  # an ensemble's training steps, split between its members
 # The policies run in float32, where a distance of order 1 rounds to ~1e-7: the barrier keeps this clearance so
 # that "never inside" holds in the metrics' float64 too (a rollout measured −3.4e−8 without it).
 FLOAT32_MARGIN = 1e-6
-OBSERVATIONS = ("position-velocity", "position")
+OBSERVATIONS = ("position-velocity", "position", "position-velocity-start")
+OBSERVATION_DIMS = {"position-velocity": 4, "position": 2, "position-velocity-start": 6}
 PLACEMENTS = ("demo", "prototype")
 TUNINGS = ("train", "per-shape")
 # The public prototype's obstacle placement: centre (−1 + 2 fx, 1 − 2 fy) in the normalised frame, radius 0.3.
@@ -73,7 +74,8 @@ class LasaProtocol:
     budget_factor: float = 1.2
     goal_tolerance: float = 0.05
     clear_margin: float = 0.02  # δ of the masked Fréchet distance
-    observation: str = "position-velocity"  # what the policy sees per step: (x, ẋ) or x alone
+    observation: str = "position-velocity"  # what the policy sees per step: (x, ẋ), x alone, or (x, ẋ, x₀) with the
+    # episode's start x₀ (needs start_copies: :func:`training_paths`)
     placement: str = "demo"  # "demo": on the test demonstration; "prototype": the paper's fixed fractions
     starts: int = 10  # rollouts per shape: the test start and starts − 1 seeded perturbations of it
     start_noise: float = 0.05
@@ -102,6 +104,9 @@ class LasaProtocol:
             raise ValueError(f"LASA commanded_velocity must be in [0, 1], got {self.commanded_velocity}")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
             raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
+        if self.observation == "position-velocity-start" and not self.start_copies:
+            raise ValueError("observing the start (position-velocity-start) needs start_copies >= 1: from the training "
+                             "demonstrations' few starts alone the policy does not generalise to a new one")
         if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
             raise ValueError(f"need detour_copies >= 0, detour_sigma > 0 and detour_decay > 0, got {self.detour_copies}, "
                              f"{self.detour_sigma} and {self.detour_decay}")
@@ -146,15 +151,15 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     """
     protocol = protocol or LasaProtocol()
     member_steps = SINGLE_POLICY_STEPS if protocol.ensemble == 1 else math.ceil(ENSEMBLE_STEPS / protocol.ensemble)
-    base = dict(obs_dim=2 if protocol.observation == "position" else 4, action_dim=2, obs_horizon=2, pred_horizon=16,
+    base = dict(obs_dim=OBSERVATION_DIMS[protocol.observation], action_dim=2, obs_horizon=2, pred_horizon=16,
                 action_horizon=8, hidden=256, depth=3, steps=member_steps, batch_size=256, lr=1e-3, warmup_steps=100,
                 displaced_obs=(0, 1) if displaced else (), sigma0=DISPLACED_SIGMA0 if displaced else 0.05)
     return SFPConfig(**{**base, **overrides})
 
 
 def observe(positions: Tensor, previous: Tensor, dt: float, observation: str, commanded: Tensor | None = None,
-            blend: float = 0.0) -> Tensor:
-    """One observation per row: [x, ẋ] or x; positions, previous (..., 2).
+            blend: float = 0.0, start: Tensor | None = None) -> Tensor:
+    """One observation per row: [x, ẋ], x, or [x, ẋ, x₀]; positions, previous, start (the episode's, x₀) (..., 2).
 
     ẋ = (x − x_prev)/dt, or with a commanded velocity ẋ_cmd (..., 2) (per second) (1 − λ)(x − x_prev)/dt + λ ẋ_cmd,
     λ = ``blend``.
@@ -164,12 +169,20 @@ def observe(positions: Tensor, previous: Tensor, dt: float, observation: str, co
     velocity = (positions - previous) / dt
     if commanded is not None and blend:
         velocity = (1.0 - blend) * velocity + blend * commanded
+    if observation == "position-velocity-start":
+        return torch.cat([positions, velocity, start], dim=-1)
     return torch.cat([positions, velocity], dim=-1)
 
 
-def observe_path(positions: Tensor, dt: float, observation: str) -> Tensor:
-    """The observations ([x, ẋ] (T, 4) or x (T, 2)), float32, along a path of positions (T, 2)."""
-    return positions.float() if observation == "position" else position_velocity(positions, dt).float()
+def observe_path(positions: Tensor, dt: float, observation: str, start: Tensor | None = None) -> Tensor:
+    """The observations ([x, ẋ] (T, 4), x (T, 2) or [x, ẋ, x₀] (T, 6) with x₀ = ``start`` (2,)), float32, along a
+    path of positions (T, 2)."""
+    if observation == "position":
+        return positions.float()
+    observed = position_velocity(positions, dt)
+    if observation == "position-velocity-start":
+        observed = torch.cat([observed, start.expand(len(positions), 2)], dim=-1)
+    return observed.float()
 
 
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
@@ -189,6 +202,28 @@ def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfi
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
 
 
+def training_paths(shape: LasaShape, protocol: LasaProtocol, seed: int) -> tuple[list[Tensor], list[Tensor]]:
+    """The training paths (T_j, 2) and the start x₀ (2,) of the episode each belongs to.
+
+    The training demonstrations, their ``start_copies`` (:func:`~casf.data.lasa.start_offset_copies`) and
+    ``detour_copies`` (:func:`~casf.data.lasa.detour_copies`) — of the demonstrations, or, when the policy observes
+    its start (``position-velocity-start``), of the start copies too: each detour then keeps the start of the path it
+    left, so the policy learns to come back to the path of *its* start. Seeded by ``seed``.
+    """
+    demos = [shape.demos[i] for i in protocol.train_demos]
+    bases = list(demos)
+    if protocol.start_copies:
+        bases += start_offset_copies(demos, protocol.start_copies, protocol.start_sigma, torch.Generator().manual_seed(seed))
+    starts = [p[0] for p in bases]
+    detoured = bases if protocol.observation == "position-velocity-start" else demos
+    paths = list(bases)
+    if protocol.detour_copies:
+        paths += detour_copies(detoured, protocol.detour_copies, protocol.detour_sigma, protocol.detour_decay,
+                               torch.Generator().manual_seed(seed))
+        starts += [p[0] for p in detoured for _ in range(protocol.detour_copies)]  # they come path by path
+    return paths, starts
+
+
 def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, progress: bool = True) -> StreamingFlowPolicy:
     """The cached policy, or a newly trained one (then cached); it executes config's T_a per plan."""
     path = policy_cache_path(shape, protocol, config, cache)
@@ -197,14 +232,9 @@ def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, 
         policy.config = replace(policy.config, action_horizon=config.action_horizon)
         return policy
     torch.manual_seed(config.seed)
-    demos = [shape.demos[i] for i in protocol.train_demos]
-    paths = list(demos)
-    if protocol.start_copies:
-        paths += start_offset_copies(demos, protocol.start_copies, protocol.start_sigma, torch.Generator().manual_seed(config.seed))
-    if protocol.detour_copies:
-        paths += detour_copies(demos, protocol.detour_copies, protocol.detour_sigma, protocol.detour_decay,
-                               torch.Generator().manual_seed(config.seed))
-    obs, actions = [observe_path(p, shape.dt, protocol.observation) for p in paths], [p.float() for p in paths]
+    paths, starts = training_paths(shape, protocol, config.seed)
+    obs = [observe_path(p, shape.dt, protocol.observation, x0) for p, x0 in zip(paths, starts)]
+    actions = [p.float() for p in paths]
     policy = StreamingFlowPolicy(config)
     policy.fit_normalizers(torch.cat(obs), torch.cat(actions))
     data = make_windows(obs, actions, config.obs_horizon, config.pred_horizon)
@@ -264,7 +294,7 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
             goal: Tensor, tolerance: float, observation: str = "position-velocity", commanded: float = 0.0) -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
 
-    Each step observes (x, ẋ), or x alone, and executes the policy's (shaped) next position; a
+    Each step observes (x, ẋ), x alone, or (x, ẋ, x₀) with x₀ the rollout's start, and executes the policy's (shaped) next position; a
     rollout within ``tolerance`` of the goal stops there. The observed velocity blends the backward
     difference of executed positions with what the policy commanded at its last step, before shaping:
 
@@ -280,8 +310,8 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     with single_thread():
         for _ in range(steps):
             v = policy.commanded_velocity
-            action = policy.act(observe(pos, prev, dt, observation, None if v is None else per_second * v.float(), commanded),
-                                pos, handler)
+            action = policy.act(observe(pos, prev, dt, observation, None if v is None else per_second * v.float(), commanded,
+                                        starts.float()), pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
             prev, pos = pos, done * pos + (1.0 - done) * action
             path.append(pos)
@@ -349,6 +379,8 @@ class ShapeRun:
     specs: list[dict]
     policy: FlowController
     params: dict[str, dict]
+    observation: str  # what the policy observes (LasaProtocol.observation)
+    starts: Tensor  # (S, 2) the rollouts' starts, the first the test demonstration's
 
 
 def _evaluate(paths: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance, goal: np.ndarray, dt: float,
@@ -425,7 +457,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor,
                      "params": chosen[method], "tuning": tuning,
                      "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
-    return ShapeRun(rows, paths, truth, shape, specs, policy, chosen)
+    return ShapeRun(rows, paths, truth, shape, specs, policy, chosen, protocol.observation, starts)
 
 
 TABLE_METRICS = (

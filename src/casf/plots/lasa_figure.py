@@ -19,20 +19,26 @@ from casf.plots.files import save_figure
 from casf.policy import FlowController  # noqa: E402
 
 
-def policy_field(policy: FlowController, demos: list[Tensor], dt: float):
-    """x -> v(x, t = 0 | h(x)) in physical units (a policy or an ensemble), h(x) = two copies of (x, ẋ_demo(x)),
-    ẋ_demo from the nearest demo sample.
+def policy_field(policy: FlowController, demos: list[Tensor], dt: float, observation: str = "position-velocity",
+                 start: Tensor | None = None):
+    """x -> v(x, t = 0 | h(x)) in physical units (a policy or an ensemble), h(x) = two copies of the observation
+    (:func:`casf.bench.lasa.observe`) at x with ẋ_demo(x), the velocity of the nearest demo sample (and the start
+    x₀ = ``start`` (2,), when observed).
 
     The policy's velocity depends on the history; the nearest demonstrated velocity makes
     a static picture of what the policy does at each point when it arrives as the demos did.
     """
+    from casf.bench.lasa import observe
+
     points = torch.cat([d[:-1] for d in demos]).float()
     velocities = torch.cat([(d[1:] - d[:-1]) / dt for d in demos]).float()
 
     def nominal(x: Tensor) -> Tensor:
         xf = x.float()
         v_demo = velocities[torch.cdist(xf, points).argmin(-1)]
-        obs = torch.cat([xf, v_demo], -1).unsqueeze(1).expand(-1, policy.config.obs_horizon, -1)
+        starts = None if start is None else start.float().expand_as(xf)
+        obs = observe(xf, xf - v_demo * dt, dt, observation, start=starts)
+        obs = obs.unsqueeze(1).expand(-1, policy.config.obs_horizon, -1)
         with torch.no_grad():
             return policy.plan_velocity(obs)(xf, 0.0).to(x)
 
@@ -47,7 +53,7 @@ def plot_lasa_shape(run, out: str | Path, resolution: int = 45) -> Path:
     everything = torch.cat([torch.as_tensor(p).reshape(-1, 2) for p in [run.truth, *run.paths.values()]])
     lo, hi = everything.min(0).values - 0.25, everything.max(0).values + 0.25
     extent = (float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
-    nominal = policy_field(run.policy, run.shape.demos, run.shape.dt)
+    nominal = policy_field(run.policy, run.shape.demos, run.shape.dt, run.observation, run.starts[0])
     cols = min(3, len(methods))
     rows = -(-len(methods) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.3 * cols, 4.3 * rows), squeeze=False, constrained_layout=True)
