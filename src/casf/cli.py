@@ -372,7 +372,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                              "the episode's start, needs --start-copies, and tracks a new start better)")
     parser.add_argument("--start-copies", type=int,
                         help="train also on N (default 0) copies of each demonstration whose start is displaced by N(0, σ²), the "
-                             "offset fading to 0 at the goal (tracks a new start better, returns after a detour worse)")
+                             "offset fading to 0 at the goal (observing (x, xdot): tracks a new start better, returns after a detour worse)")
     parser.add_argument("--start-sigma", type=float, help="σ of --start-copies (normalised units, default 0.1)")
     parser.add_argument("--detour-copies", type=int,
                         help="train also on N (default 8) copies of each demonstration displaced by N(0, σ²) at a random phase, the "

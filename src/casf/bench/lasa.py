@@ -294,9 +294,10 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
             goal: Tensor, tolerance: float, observation: str = "position-velocity", commanded: float = 0.0) -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
 
-    Each step observes (x, ẋ), x alone, or (x, ẋ, x₀) with x₀ the rollout's start, and executes the policy's (shaped) next position; a
-    rollout within ``tolerance`` of the goal stops there. The observed velocity blends the backward
-    difference of executed positions with what the policy commanded at its last step, before shaping:
+    Each step observes (x, ẋ), x alone, or (x, ẋ, x₀) with x₀ the rollout's start, and executes the
+    policy's (shaped) next position; a rollout within ``tolerance`` of the goal stops there. The observed
+    velocity blends the backward difference of executed positions with what the policy commanded at its
+    last step, before shaping:
 
         ẋ_obs = (1 − λ) (x − x_prev)/dt + λ v(a, t | h)/((T_p − 1) dt),    λ = ``commanded`` ∈ [0, 1]
 
