@@ -37,7 +37,7 @@ def policy_field(policy: FlowController, demos: list[Tensor], dt: float, observa
         xf = x.float()
         v_demo = velocities[torch.cdist(xf, points).argmin(-1)]
         starts = None if start is None else start.float().expand_as(xf)
-        obs = observe(xf, xf - v_demo * dt, dt, observation, start=starts)
+        obs = observe(xf, xf, dt, observation, commanded=v_demo, blend=1.0, start=starts)  # ẋ = ẋ_demo exactly
         obs = obs.unsqueeze(1).expand(-1, policy.config.obs_horizon, -1)
         with torch.no_grad():
             return policy.plan_velocity(obs)(xf, 0.0).to(x)
