@@ -21,6 +21,7 @@ from casf.cli import main
     (["bench", "lasa", "--scenario", "/no/such/file.json", "--quick"], "cannot read scenario /no/such/file.json: [Errno 2]"),
     (["bench", "lasa", "--methods", "magic", "--quick"], "unknown method 'magic'"),
     (["bench", "lasa", "--start-copies", "-1", "--quick"], "need start_copies >= 0"),
+    (["bench", "lasa", "--observation", "position-velocity-start", "--quick"], "position-velocity-start) needs start_copies >= 1"),
     (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
     (["bench", "lasa", "--commanded-velocity", "1.5", "--quick"], "commanded_velocity must be in [0, 1], got 1.5"),
     (["bench", "lasa", "--action-horizon", "16", "--quick"], "action_horizon must be in [1, pred_horizon - 1 = 15], got 16"),
