@@ -35,7 +35,7 @@ from torch import Tensor
 
 from casf.bench.report import npz_path
 from casf.data import make_windows
-from casf.data.lasa import SHAPES, LasaShape, detour_copies, load_lasa, position_velocity, start_offset_copies
+from casf.data.lasa import SHAPES, LasaShape, detour_copies, load_lasa, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -50,8 +50,8 @@ ENSEMBLE_STEPS = 2100  # an ensemble's training steps, split between its members
 # The policies run in float32, where a distance of order 1 rounds to ~1e-7: the barrier keeps this clearance so
 # that "never inside" holds in the metrics' float64 too (a rollout measured −3.4e−8 without it).
 FLOAT32_MARGIN = 1e-6
-OBSERVATIONS = ("position-velocity", "position", "position-velocity-start")
-OBSERVATION_DIMS = {"position-velocity": 4, "position": 2, "position-velocity-start": 6}
+OBSERVATION_DIMS = {"position-velocity": 4, "position": 2, "position-velocity-start": 6}  # what the policy sees per step
+OBSERVATIONS = tuple(OBSERVATION_DIMS)
 PLACEMENTS = ("demo", "prototype")
 TUNINGS = ("train", "per-shape")
 # The public prototype's obstacle placement: centre (−1 + 2 fx, 1 − 2 fy) in the normalised frame, radius 0.3.
@@ -175,14 +175,11 @@ def observe(positions: Tensor, previous: Tensor, dt: float, observation: str, co
 
 
 def observe_path(positions: Tensor, dt: float, observation: str, start: Tensor | None = None) -> Tensor:
-    """The observations ([x, ẋ] (T, 4), x (T, 2) or [x, ẋ, x₀] (T, 6) with x₀ = ``start`` (2,)), float32, along a
-    path of positions (T, 2)."""
-    if observation == "position":
-        return positions.float()
-    observed = position_velocity(positions, dt)
-    if observation == "position-velocity-start":
-        observed = torch.cat([observed, start.expand(len(positions), 2)], dim=-1)
-    return observed.float()
+    """:func:`observe` along a path of positions (T, 2), float32: ẋ the backward difference, ẋ_0 = 0 (a path starts at
+    rest), x₀ = ``start`` (2,) when observed."""
+    previous = torch.cat([positions[:1], positions[:-1]])
+    starts = None if start is None else start.expand_as(positions)
+    return observe(positions, previous, dt, observation, start=starts).float()
 
 
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
@@ -305,14 +302,15 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     λ > 0 a shaped detour is seen as the motion the policy meant, a history nearer the demonstrations.
     """
     policy.reset()
-    pos, prev = starts.float(), starts.float()
+    origin = starts.float()  # x₀, observed when the policy sees its start
+    pos, prev = origin, origin
     path = [pos]
     per_second = 1.0 / ((policy.config.pred_horizon - 1) * dt)  # v is per unit flow time
     with single_thread():
         for _ in range(steps):
             v = policy.commanded_velocity
             action = policy.act(observe(pos, prev, dt, observation, None if v is None else per_second * v.float(), commanded,
-                                        starts.float()), pos, handler)
+                                        origin), pos, handler)
             done = ((pos - goal).norm(dim=-1, keepdim=True) < tolerance).float()
             prev, pos = pos, done * pos + (1.0 - done) * action
             path.append(pos)

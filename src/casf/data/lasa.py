@@ -55,13 +55,6 @@ def load_lasa(name: str, downsample: int = 10) -> LasaShape:
     return LasaShape(name, demos, float(data.dt) * downsample, lo, hi)
 
 
-def position_velocity(positions: Tensor, dt: float) -> Tensor:
-    """Observations [x, ẋ] (T, 4) from positions (T, 2): backward differences, ẋ_0 = 0 (starts at rest)."""
-    velocity = torch.zeros_like(positions)
-    velocity[1:] = (positions[1:] - positions[:-1]) / dt
-    return torch.cat([positions, velocity], dim=-1)
-
-
 def start_offset_copies(paths: list[Tensor], copies: int, sigma: float, generator: torch.Generator) -> list[Tensor]:
     """``copies`` variants of every path (T, 2) whose start is displaced and whose end is not:
 
