@@ -119,6 +119,9 @@ def test_bad_protocol_values_are_errors():
         LasaProtocol(placement="random")
     with pytest.raises(ValueError, match="starts must be >= 1, got 0"):
         LasaProtocol(starts=0)
+    for bad in (0.5, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="restore_speed must be a finite factor >= 1"):
+            LasaProtocol(restore_speed=bad)
 
 
 def test_the_geometry_floor_presses_a_path_onto_the_boundary_and_keeps_the_rest():
@@ -290,3 +293,56 @@ def test_the_shape_figure_draws_the_field_of_every_observation(tmp_path, observa
     run = run_shape("Line", ["none", "casf-barrier"], protocol, lasa_config(protocol, **tiny), tmp_path, progress=False)
     assert run.observation == observation and torch.equal(run.starts[0], load_lasa("Line").demos[6][0].float())
     assert plot_lasa_shape(run, tmp_path / "line.png", resolution=6).stat().st_size > 0
+
+
+@pytest.mark.parametrize("tuning", ["train", "per-shape"])
+def test_the_speed_given_back_reaches_the_barrier_methods_and_no_other(tmp_path, tuning, monkeypatch):
+    """--restore-speed C: every barrier handler is built with restore_speed = C (and its row says so), others without."""
+    import casf.bench.lasa as lasa
+    from casf.methods import make_handler
+
+    built = []
+
+    def recorded(method, obstacles, **params):
+        built.append((method, params))
+        return make_handler(method, obstacles, **params)
+
+    monkeypatch.setattr(lasa, "make_handler", recorded)
+
+    protocol = LasaProtocol(restore_speed=2.0, detour_copies=1, starts=1, ensemble=1, budget_factor=0.1, tuning=tuning)
+    tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8)
+    run = lasa.run_shape("Line", ["cbf", "casf-barrier", "casf-directional"], protocol, lasa.lasa_config(protocol, **tiny),
+                         tmp_path, progress=False)
+    assert {m for m, _ in built} == {"cbf", "casf-barrier", "casf-directional"}
+    assert all((p.get("restore_speed") == 2.0) == (m != "cbf") for m, p in built)
+    assert [r["params"].get("restore_speed") for r in run.rows] == [None, 2.0, 2.0]
+
+
+def test_tracking_references_move_the_training_demonstrations_to_the_start():
+    """Demonstrations that differ by a bump between fixed ends, the held-out one demonstration 1 moved to a new start:
+    the oracle finds it (Fréchet 0), the mean is off by the mean bump's difference, and a second start adds its offset."""
+    from casf.bench.lasa import TABLE_METRICS, format_table, tracking_references
+    from casf.data.lasa import LasaShape, linear_fade
+
+    s = torch.linspace(0.0, 1.0, 101, dtype=torch.float64)[:, None]
+    line = torch.cat([s - 1.0, torch.zeros_like(s)], -1)  # (−1, 0) → (0, 0)
+    bump = torch.cat([torch.zeros_like(s), torch.sin(torch.pi * s)], -1)  # 0 at both ends
+    demos = [line + a * bump for a in (0.0, 0.2, 0.5)]
+    start = torch.tensor([-1.3, 0.0], dtype=torch.float64)  # along the line: the bumps stay perpendicular to it
+    held_out = demos[1] + linear_fade(101) * (start - demos[1][0])
+    assert torch.equal(held_out[0], start) and torch.equal(held_out[-1], demos[1][-1])  # moved start, the same goal
+    shape = LasaShape("toy", [*demos, held_out], 0.1, np.zeros(2), np.ones(2))
+    every = tracking_references(shape, LasaProtocol(train_demos=(0, 1, 2), test_demo=3), start[None])
+    assert every["tracking_reference_best"] < 1e-9  # the oracle picks demonstration 1
+    assert every["tracking_reference_mean"] == pytest.approx(0.7 / 3 - 0.2, abs=1e-3)  # the mean bump against 0.2
+    without = tracking_references(shape, LasaProtocol(train_demos=(0, 2), test_demo=3), start[None])
+    assert without["tracking_reference_best"] == pytest.approx(0.2, abs=1e-3)  # the nearest bump, 0, is 0.2 away
+    assert without["tracking_reference_mean"] == pytest.approx(0.05, abs=1e-3)  # (0 + 0.5) / 2 against 0.2
+    starts = torch.stack([start, start + torch.tensor([0.0, 0.1], dtype=torch.float64)])
+    two = tracking_references(shape, LasaProtocol(train_demos=(0, 1, 2), test_demo=3), starts)
+    assert two["tracking_reference_best_first_start"] == every["tracking_reference_best"]
+    assert two["tracking_reference_best"] == pytest.approx(0.05, abs=1e-3)  # (0 + 0.1) / 2: the second start's offset
+    rows = [{"task": "toy", "method": m, **{k: 0.0 for k, _ in TABLE_METRICS}, "masked_frechet_floor": 0.0, **two}
+            for m in ("none", "casf-barrier")]
+    table = format_table(rows)
+    assert "(best demo, oracle)" in table and "(demos' mean)" in table and "(geometry floor)" in table

@@ -119,6 +119,36 @@ def test_directional_mode_leaves_departing_velocity_unchanged(scene):
         assert torch.allclose(directional(x, tangential), tangential)
 
 
+@given(scenes(), st.floats(1.0, 4.0))
+def test_restore_speed_gives_back_only_the_speed_the_shaping_took(scene, cap):
+    """ṽ_c = ṽ · clamp(‖v‖/‖ṽ‖, 1, c): the shaped direction, never faster than v or c ṽ, unchanged where not slowed."""
+    shaper, x, v = scene
+    restored = CASF(shaper.constraints.fields[0], kappa=shaper.kappa, alpha=shaper.alpha, beta=shaper.beta,
+                    schedule=shaper.schedule, directional=shaper.directional, restore_speed=cap)
+    u, r = shaper(x, v), restored(x, v)
+    speed, shaped, out = v.norm(dim=-1), u.norm(dim=-1), r.norm(dim=-1)
+    torch.testing.assert_close(out, torch.minimum(torch.maximum(shaped, speed), cap * shaped), rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(r * shaped[:, None], u * out[:, None], rtol=1e-10, atol=1e-14)  # parallel to ṽ
+    faster = shaped >= speed * (1 + 1e-12)  # (where ‖ṽ‖ = ‖v‖ to rounding the two norms may order either way)
+    assert torch.equal(r[faster], u[faster])
+
+
+@given(st.integers(0, 10_000), st.floats(1.0, 4.0))
+def test_restored_speed_keeps_the_barrier_bound_times_the_cap(seed, cap):
+    """One sphere, the barrier: |ṽ·n| <= c |v·n| d / (d + w α0) outside, and the approach is never reversed."""
+    g = torch.Generator().manual_seed(seed)
+    sphere = Sphere([0.0, 0.0, 0.0], 0.5)
+    shaper = CASF(sphere, kappa=5.0, schedule="barrier", restore_speed=cap)
+    x = torch.randn(512, 3, generator=g, dtype=F64)
+    v = torch.randn(512, 3, generator=g, dtype=F64)
+    d, n = sphere.distance_and_gradient(x)
+    approach, shaped = (v * n).sum(-1), (shaper(x, v) * n).sum(-1)
+    out = (approach < 0) & (d > 0)
+    bound = cap * approach.abs() * d / (d + torch.exp(-5.0 * d.square()) * 0.1)
+    assert (shaped[out].abs() <= bound[out] * (1 + 1e-12) + 1e-12).all()
+    assert (shaped * approach >= -1e-12).all()
+
+
 @given(st.sampled_from([(), (7,), (3, 5)]), st.integers(0, 1000), st.sampled_from([1, 2, 5]))
 def test_batch_shapes_give_the_same_per_sample_answers(batch, seed, k):
     g = torch.Generator().manual_seed(seed)
@@ -171,17 +201,18 @@ def test_k_greater_than_d_exact_when_constraints_are_blocked():
     assert abs(u[1, 0].item()) <= 1e-14 and u[1, 1].item() == pytest.approx(1.0, abs=1e-8)
 
 
-@pytest.mark.parametrize("margin, floor", [(1e-9, 0.0), (0.0, -1e-13)])
-def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_not(margin, floor):
+@pytest.mark.parametrize("margin, floor, restore", [(1e-9, 0.0, 1.0), (0.0, -1e-13, 1.0), (1e-9, 0.0, 2.0)])
+def test_barrier_keeps_1000_euler_rollouts_outside_and_the_paper_schedule_does_not(margin, floor, restore):
     """Persistent pushes into two spheres and a box for 1,500 Euler steps, each the shaper's safe step under a cap.
 
     With margin 0 the distance decays to the rounding of |x − c| − r (~1e-16); a margin of
-    1e-9 keeps it strictly positive. The paper schedule, stepping the same cap, penetrates.
+    1e-9 keeps it strictly positive, also with the speed restored up to 2×. The paper schedule,
+    stepping the same cap, penetrates.
     """
     g = torch.Generator().manual_seed(7)
     obstacles = [Sphere(torch.tensor([[0.0, 0.0], [1.2, 0.4]], dtype=F64), torch.tensor([0.5, 0.3], dtype=F64)),
                  Box([-0.6, 1.2], [0.3, 0.2])]
-    barrier = CASF(obstacles, schedule="barrier", margin=margin)
+    barrier = CASF(obstacles, schedule="barrier", margin=margin, restore_speed=restore)
     paper = CASF(obstacles, schedule="paper")
     start = torch.randn(1000, 2, generator=g, dtype=F64) * 2.0
     start = start[(barrier.constraints(start)[0] > 0.05).all(-1)]
@@ -289,6 +320,9 @@ def test_bad_input_errors():
         CASF([Sphere([0.0, 0.0], 0.5), Box([1.0, 1.0], [0.1, 0.1])], kappa=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs the velocity"):
         CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))
+    for bad in (0.5, math.nan, math.inf):
+        with pytest.raises(ValueError, match="restore_speed"):
+            CASF(Sphere([0.0, 0.0], 0.5), schedule="barrier", restore_speed=bad)
 
 
 @pytest.mark.parametrize("directional", [False, True])

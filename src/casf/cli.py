@@ -218,7 +218,7 @@ def _lasa_setup(args):
     if args.action_horizon is not None:
         overrides["action_horizon"] = args.action_horizon
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
-              "detour_decay", "ensemble", "commanded_velocity")
+              "detour_decay", "ensemble", "commanded_velocity", "restore_speed")
     values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}  # unset: LasaProtocol's default
     if args.quick:
         values.setdefault("ensemble", 1)  # a smoke test trains one small policy
@@ -394,6 +394,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="observe the velocity as (1-LAMBDA) x the executed positions' difference + LAMBDA x the "
                              "policy's own commanded velocity before shaping (default 1: what it commanded; 0: what the "
                              "robot did, the rule before; rollouts only, the cached policies stay)")
+    parser.add_argument("--restore-speed", type=float, metavar="C",
+                        help="the barrier methods give back the speed their shaping took, up to C times the shaped speed "
+                             "(CASF restore_speed; default 1: off; the bound on the approach grows by C, zero violation stays)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -35,7 +35,7 @@ from torch import Tensor
 
 from casf.bench.report import npz_path
 from casf.data import make_windows
-from casf.data.lasa import SHAPES, LasaShape, detour_copies, load_lasa, start_offset_copies
+from casf.data.lasa import SHAPES, LasaShape, detour_copies, linear_fade, load_lasa, start_offset_copies
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -91,6 +91,8 @@ class LasaProtocol:
     # at the training budget of one policy")
     commanded_velocity: float = 1.0  # λ of :func:`rollout`: the observed ẋ is the commanded velocity (1) or the executed one (0);
     # chosen on validation folds 5 and 4 over seeds 0–2 (docs/experiments.md, "LASA: observing the commanded velocity")
+    restore_speed: float = 1.0  # the barrier methods give back the speed their shaping took, up to this factor (CASF's
+    # restore_speed; 1: off — measured on validation folds 5 and 4, not kept: docs/experiments.md, "LASA: the speed given back")
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
@@ -100,6 +102,8 @@ class LasaProtocol:
         for name in ("starts", "ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LASA {name} must be >= 1, got {getattr(self, name)}")
+        if not 1.0 <= self.restore_speed < math.inf:
+            raise ValueError(f"LASA restore_speed must be a finite factor >= 1 (1: off), got {self.restore_speed}")
         if not 0.0 <= self.commanded_velocity <= 1.0:
             raise ValueError(f"LASA commanded_velocity must be in [0, 1], got {self.commanded_velocity}")
         if self.start_copies < 0 or not self.start_sigma > 0.0:
@@ -133,6 +137,17 @@ TUNING_GRIDS = {
     "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
     **{m: [{**METHOD_PARAMS[m], "alpha": a} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)] for m in ("casf-barrier", "casf-directional")},
 }
+
+
+BARRIER_METHODS = ("casf-barrier", "casf-directional")
+
+
+def method_params(method: str, params: dict, protocol: LasaProtocol) -> dict:
+    """The parameters a method runs with under the protocol: ``params``, and for the barrier methods the protocol's
+    ``restore_speed`` where it is on."""
+    if method in BARRIER_METHODS and protocol.restore_speed != 1.0:
+        return {**params, "restore_speed": protocol.restore_speed}
+    return params
 
 
 def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:
@@ -349,6 +364,26 @@ def pressed_onto_boundary(path: np.ndarray, obstacles: Sequence, passes: int = 8
     return x.numpy()
 
 
+def tracking_references(shape: LasaShape, protocol: LasaProtocol, starts: Tensor) -> dict[str, float]:
+    """What the unshaped policy's Fréchet distance to the held-out demonstration is read against, no policy involved:
+    the training demonstrations p_j moved to each rollout's start x₀ with an offset that fades to 0 at the goal,
+    p_j + (1 − i/(T − 1)) (x₀ − p_j(0)) (:func:`~casf.data.lasa.linear_fade`), and their Fréchet distance to the
+    held-out demonstration, means over the starts (S, 2) (and from the first start, the test demonstration's own):
+
+    - ``tracking_reference_mean``: the moved demonstrations' index-aligned mean — a predictor that needs no learning;
+    - ``tracking_reference_best``: the moved demonstration nearest the held-out one, chosen *with* it — an oracle.
+    """
+    truth = arc_length_resample(shape.demos[protocol.test_demo].numpy())
+    demos = torch.stack([shape.demos[i] for i in protocol.train_demos])  # (N, T, 2): LASA's demonstrations share T
+    x0 = starts.to(demos.dtype)[:, None, None, :]  # (S, 1, 1, 2)
+    moved = (demos + linear_fade(demos.shape[1], demos.dtype) * (x0 - demos[:, :1])).numpy()  # (S, N, T, 2)
+    frechet = lambda path: discrete_frechet(arc_length_resample(path), truth)  # noqa: E731
+    mean = np.array([frechet(m.mean(0)) for m in moved])  # (S,)
+    best = np.array([min(frechet(p) for p in m) for m in moved])  # (S,)
+    return {"tracking_reference_mean": float(mean.mean()), "tracking_reference_best": float(best.mean()),
+            "tracking_reference_mean_first_start": float(mean[0]), "tracking_reference_best_first_start": float(best[0])}
+
+
 def trajectory_metrics(path: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, clearance: Callable[[np.ndarray], np.ndarray],
                        goal: np.ndarray, dt: float, protocol: LasaProtocol) -> dict:
     """The JSON metrics of one rollout (T, 2) against the unshaped rollout and the ground truth."""
@@ -436,6 +471,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
     floor = float(np.nanmean([masked_frechet(pressed[:, s], paths["none"][:, s], clearance, protocol.clear_margin)
                               for s in range(len(starts))]))
     crosses = bool(clearance(truth).min() < 0.0)
+    references = tracking_references(shape, protocol, starts)
     chosen = {**METHOD_PARAMS, **(params or {})}
     rows = []
     for method in methods:
@@ -443,17 +479,20 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
             tuned = {}
 
             def score(p, method=method):
-                tuned[json.dumps(p, sort_keys=True)] = path = run(make_handler(method, obstacles, **p).float())
+                handler = make_handler(method, obstacles, **method_params(method, p, protocol)).float()
+                tuned[json.dumps(p, sort_keys=True)] = path = run(handler)
                 return evaluate(path)
 
-            chosen[method], metrics = _tune(method, score)
-            paths[method] = tuned[json.dumps(chosen[method], sort_keys=True)]
+            best, metrics = _tune(method, score)
+            paths[method] = tuned[json.dumps(best, sort_keys=True)]
+            chosen[method] = method_params(method, best, protocol)
         else:
+            chosen[method] = method_params(method, chosen[method], protocol)
             if method != "none":
                 paths[method] = run(make_handler(method, obstacles, **chosen[method]).float())
             metrics = evaluate(paths[method])
         tuning = "per-shape (tuned on the test set)" if protocol.tuning == "per-shape" and method in TUNING_GRIDS else "train"
-        rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor,
+        rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor, **references,
                      "params": chosen[method], "tuning": tuning,
                      "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
     return ShapeRun(rows, paths, truth, shape, specs, policy, chosen, protocol.observation, starts)
@@ -468,9 +507,16 @@ TABLE_METRICS = (
     ("goal_distance", "final distance to goal"),
     ("success", "success rate over the starts"),
     ("masked_frechet_std", "masked F.D. vs unshaped, std over the starts"),
-    ("frechet_gt", "Fréchet to the held-out demo, unshaped row = tracking without shaping"),
+    ("frechet_gt", "Fréchet to the held-out demo, unshaped row = tracking without shaping; below: the training demos moved to each start"),
     ("early_at_goal", "rollouts at the goal before 0.9 x the demo's length (the prototype rejects them)"),
 )
+
+
+# Lines printed under a metric's block, from per-shape quantities every row carries: (label, row key).
+REFERENCE_LINES = {
+    "masked_frechet": (("(geometry floor)", "masked_frechet_floor"),),  # the unshaped rollouts pressed onto the boundary
+    "frechet_gt": (("(demos' mean)", "tracking_reference_mean"), ("(best demo, oracle)", "tracking_reference_best")),
+}
 
 
 def format_table(rows: list[dict]) -> str:
@@ -478,7 +524,9 @@ def format_table(rows: list[dict]) -> str:
 
     Several rows of one (shape, method) — leave-one-out folds — are averaged. Cells are means over the
     rollouts from every start, except M.P.D. and min clearance (the worst start). Under the masked F.D. a line
-    "(geometry floor)": the unshaped rollouts pressed onto the obstacles' boundary (:func:`pressed_onto_boundary`).
+    "(geometry floor)": the unshaped rollouts pressed onto the obstacles' boundary (:func:`pressed_onto_boundary`);
+    under the Fréchet distance to the held-out demonstration the training demonstrations moved to each start, their
+    mean and the nearest in hindsight (:func:`tracking_references`).
     """
     shapes = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
@@ -491,9 +539,10 @@ def format_table(rows: list[dict]) -> str:
             values = [float(np.mean([float(r[key]) for r in rows if r["task"] == s and r["method"] == m])) for s in shapes]
             mean = np.nanmean(values) if not all(np.isnan(values)) else float("nan")
             lines.append(f"  {m:<17}" + "".join(f"{v:>{width + 1}.4f}" for v in [*values, mean]))
-        if key == "masked_frechet" and all("masked_frechet_floor" in r for r in rows):  # the geometry's share
-            floor = [float(np.mean([r["masked_frechet_floor"] for r in rows if r["task"] == s])) for s in shapes]
-            lines.append(f"  {'(geometry floor)':<17}" + "".join(f"{v:>{width + 1}.4f}" for v in [*floor, np.nanmean(floor)]))
+        for label, reference in REFERENCE_LINES.get(key, ()):
+            if all(reference in r for r in rows):
+                values = [float(np.mean([r[reference] for r in rows if r["task"] == s])) for s in shapes]
+                lines.append(f"  {label:<17}" + "".join(f"{v:>{width + 1}.4f}" for v in [*values, np.nanmean(values)]))
         lines.append("")
     return "\n".join(lines)
 

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, rollout, shape_policy
+from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, method_params, rollout, shape_policy
 from casf.data.lasa import load_lasa
 from casf.eval.metrics import masked_frechet, max_penetration_depth
 from casf.fields.spec import field_from_spec
@@ -54,7 +54,7 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         unshaped = run(None)
         for method in methods:
             for index, params in enumerate(grid[method]):
-                paths = run(make_handler(method, obstacles, **params).float())
+                paths = run(make_handler(method, obstacles, **method_params(method, params, protocol)).float())
                 mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin) for s in range(len(starts))])
                 mpd = max(max_penetration_depth(clearance(paths[:, s])) for s in range(len(starts)))
                 scores.setdefault((method, index), []).append((float(mfd), mpd))

@@ -55,6 +55,11 @@ def load_lasa(name: str, downsample: int = 10) -> LasaShape:
     return LasaShape(name, demos, float(data.dt) * downsample, lo, hi)
 
 
+def linear_fade(steps: int, dtype: torch.dtype = torch.float64) -> Tensor:
+    """(T, 1): 1 − i/(T − 1) for i = 0 … T − 1; p + fade δ moves a path's start by δ and keeps its goal."""
+    return 1.0 - torch.linspace(0.0, 1.0, steps, dtype=dtype)[:, None]
+
+
 def start_offset_copies(paths: list[Tensor], copies: int, sigma: float, generator: torch.Generator) -> list[Tensor]:
     """``copies`` variants of every path (T, 2) whose start is displaced and whose end is not:
 
@@ -68,7 +73,7 @@ def start_offset_copies(paths: list[Tensor], copies: int, sigma: float, generato
         raise ValueError(f"need copies >= 0 and sigma > 0, got {copies} and {sigma}")
     out = []
     for p in paths:
-        fade = 1.0 - torch.linspace(0.0, 1.0, len(p), dtype=p.dtype)[:, None]  # (T, 1)
+        fade = linear_fade(len(p), p.dtype)  # (T, 1)
         out += [p + fade * sigma * torch.randn(1, 2, generator=generator, dtype=p.dtype) for _ in range(copies)]
     return out
 

@@ -71,6 +71,13 @@ class CASF(ConstraintHandler):
     Without it the rest of the step is left to further sub-steps, each as short when the state
     presses on a constraint.
 
+    ``restore_speed=c`` (beyond the paper; c >= 1, 1 = off): where the shaping slowed the velocity, its
+    speed is given back up to the factor c, ṽ ← ṽ · min(‖v‖ / ‖ṽ‖, c) — the public prototype rescales to
+    ‖v‖ without a cap, which undoes the barrier head-on. Capped, the barrier's bound becomes
+    |ṽ·n| <= c |v·n| d / (d + w α0): d still decays at most exponentially, and the safe Euler step,
+    computed from the velocity executed, is unchanged. Velocities the shaping did not slow (departing
+    ones in directional mode; the tangential speed-up of β < 0) are left as they are.
+
     ``directional=True`` (beyond the paper): each constraint's term is gated
     by g(s_k), s_k = −(n_k·v)/‖v‖ the cosine of the approach angle
     (:func:`approach_gate`): velocities moving away from or along a constraint
@@ -94,6 +101,7 @@ class CASF(ConstraintHandler):
             in float64 after long pushes); a margin of 1e-9 makes d > 0 strict.
         gate_width: the approach cosine at which the gate is fully open.
         tangent_floor: lower bound of c = 1 + Σ w β.
+        restore_speed: c >= 1, the most a slowed velocity is sped back up towards ‖v‖ (1: off).
         slide: spend a short Euler step's remaining time along the binding constraint (barrier schedule).
         compile: run the two stages (fields and gains; the solve) through ``torch.compile``
             with dynamic batch size. Compiled separately on purpose: fused into one graph,
@@ -117,6 +125,7 @@ class CASF(ConstraintHandler):
         margin: float = 0.0,
         gate_width: float = 0.1,
         tangent_floor: float = 0.25,
+        restore_speed: float = 1.0,
         slide: bool = False,
         compile: bool = False,
     ):
@@ -132,6 +141,9 @@ class CASF(ConstraintHandler):
         self.margin = require_number(margin, "margin")
         self.gate_width = float(gate_width)
         self.tangent_floor = float(tangent_floor)
+        self.restore_speed = require_number(restore_speed, "restore_speed")
+        if not self.restore_speed >= 1.0:
+            raise ValueError(f"restore_speed must be >= 1 (1: off), got {restore_speed}")
         if slide and schedule != "barrier":
             raise ValueError("slide spends the time the barrier's step bound leaves: it needs schedule='barrier'")
         self.slide = bool(slide)
@@ -348,7 +360,15 @@ class CASF(ConstraintHandler):
     def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
         """Batch last: ṽ (D, B) and the rows it was shaped by."""
         rows, _, _, rho, c = self._metric_t(xt, vt)
-        return self._solve(vt, rows.n, rho, c), rows
+        return self._restored_t(vt, self._solve(vt, rows.n, rho, c)), rows
+
+    def _restored_t(self, vt: Tensor, ut: Tensor) -> Tensor:
+        """Batch last: the shaped velocity ut (D, B) with the speed the shaping took from vt (D, B) given back,
+        ut · clamp(‖v‖ / ‖u‖, 1, ``restore_speed``)."""
+        if self.restore_speed == 1.0:
+            return ut
+        speed = ut.norm(dim=0).clamp_min(torch.finfo(ut.dtype).tiny)
+        return ut * (vt.norm(dim=0) / speed).clamp(1.0, self.restore_speed)
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
