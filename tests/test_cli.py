@@ -43,10 +43,12 @@ from casf.cli import main
     (["bench", "lasa", "--gain", "nan", "--quick"], "SFPConfig.gain must be >= 0, got nan"),
     (["bench", "lasa", "--shapes", ",", "--quick"], "no LASA shape named in ','"),
     (["bench", "lasa", "--methods", ",", "--quick"], "no method named in ','"),
-    (["bench", "lasa-sweep", "--methods", "none", "--quick"], "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
+    (["bench", "lasa-sweep", "--methods", "none", "--quick"],
+     "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
     (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),
     (["bench", "lasa", "--cache", sys.executable, "--quick"], "is a file; give a folder"),
-    (["demo", "--quick", "--out", sys.executable], f"[Errno 17] File exists: '{sys.executable}'"),  # an OSError from the user's path: one line too
+    # an OSError from the user's path: one line too
+    (["demo", "--quick", "--out", sys.executable], f"[Errno 17] File exists: '{sys.executable}'"),
     (["bench", "lasa", "--train-steps", "0", "--quick"], "--train-steps must be a positive number, got 0"),
     (["bench", "barrier", "--seed", "-1"], "--seed must be a non-negative integer below 2**63, got -1"),
     (["bench", "lasa", "--observation", "nope"], "argument --observation: invalid choice: 'nope'"),  # argparse's own: one line
@@ -76,7 +78,8 @@ def test_bench_barrier_writes_a_table_and_json(tmp_path, capsys):
 
 def test_demo_runs_end_to_end(tmp_path):
     main(["demo", "--quick", "--out", str(tmp_path / "demo"), "--cache", str(tmp_path / "cache"), "--no-progress"])
-    assert {"shaping.png", "lasa_Sshape.png", "lasa_sshape.json", "lasa_sshape_trajectories.npz"} <= {p.name for p in (tmp_path / "demo").iterdir()}
+    written = {p.name for p in (tmp_path / "demo").iterdir()}
+    assert {"shaping.png", "lasa_Sshape.png", "lasa_sshape.json", "lasa_sshape_trajectories.npz"} <= written
     rows = {r["method"]: r for r in json.loads((tmp_path / "demo" / "lasa_sshape.json").read_text())["rows"]}
     assert rows["none"]["mpd"] > 0.0 and rows["casf-barrier"]["mpd"] == 0.0 and rows["casf-directional"]["mpd"] == 0.0
 
@@ -160,7 +163,8 @@ def test_library_entry_points_check_their_numbers(tmp_path):
         (lambda: HardProjection(Sphere([0.0, 0.0], 0.2), margin=float("nan")), "margin must be a finite number >= 0, got nan"),
         (lambda: generate_demos(Robot.load("ur5e"), "hammer", 1, posture_noise=float("inf")), "posture_noise must be a finite number >= 0"),
         (lambda: samples_from_points(torch.ones(5, 3), torch.ones(5, 3)), "the 5 points coincide"),
-        (lambda: load_scenario({"obstacles": [{"type": "sphere", "center": [100, 100], "radius": "10"}]}), "radius must be a number, got '10'"),
+        (lambda: load_scenario({"obstacles": [{"type": "sphere", "center": [100, 100], "radius": "10"}]}),
+         "radius must be a number, got '10'"),
     ):
         with pytest.raises(ValueError, match=re.escape(message)):
             call()

@@ -213,7 +213,8 @@ def test_the_commanded_velocity_is_a_rollout_setting_not_a_policy_one(tmp_path):
         shape, LasaProtocol(commanded_velocity=0.5), config, tmp_path)
     with pytest.raises(ValueError, match=r"commanded_velocity must be in \[0, 1\], got 1.5"):
         LasaProtocol(commanded_velocity=1.5)
-    assert LasaProtocol().commanded_velocity == 1.0 and LasaProtocol(observation="position").commanded_velocity == 1.0  # x alone: no ẋ to blend
+    # (x alone: no ẋ to blend)
+    assert LasaProtocol().commanded_velocity == 1.0 and LasaProtocol(observation="position").commanded_velocity == 1.0
 
 
 def test_barrier_grids_vary_alpha0_at_the_rule():
@@ -232,8 +233,8 @@ def test_an_ensemble_splits_one_policys_training():
     assert lasa_config(LasaProtocol(ensemble=1)).steps == SINGLE_POLICY_STEPS  # the single policy of earlier tables
     assert lasa_config(LasaProtocol(ensemble=4)).steps == 525 and lasa_config(LasaProtocol(ensemble=2), steps=9).steps == 9
     setup = lambda *a: _lasa_setup(build_parser().parse_args(["bench", "lasa", *a]))[:2]  # noqa: E731
-    assert [(p.ensemble, c.steps) for p, c in (setup(), setup("--ensemble", "1"), setup("--quick"), setup("--quick", "--ensemble", "2"))] == [
-        (3, 700), (1, 2000), (1, 300), (2, 300)]
+    settings = (setup(), setup("--ensemble", "1"), setup("--quick"), setup("--quick", "--ensemble", "2"))
+    assert [(p.ensemble, c.steps) for p, c in settings] == [(3, 700), (1, 2000), (1, 300), (2, 300)]
 
 
 def test_observing_the_start_detours_every_path_and_keeps_its_start():

@@ -254,7 +254,8 @@ def test_a_held_sample_ends_the_euler_step_at_once_and_a_moving_one_does_not():
 
         def euler_step(self, x, v, dt):
             Holding.calls += 1
-            h = torch.where(Holding.moving, 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1]), torch.zeros(x.shape[:-1], dtype=x.dtype))
+            step = 0.1 * torch.as_tensor(dt, dtype=x.dtype).expand(x.shape[:-1])
+            h = torch.where(Holding.moving, step, torch.zeros(x.shape[:-1], dtype=x.dtype))
             return x + h[..., None] * v, h
 
     obs, start = torch.zeros(2, 2, 2), torch.zeros(2, 2)

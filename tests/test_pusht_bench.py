@@ -37,7 +37,8 @@ def test_protocols_keep_their_own_episode_count_unless_told():
     from casf.bench.pusht import PushTProtocol, pusht_protocol
 
     assert (pusht_protocol("sfp").first_seed, pusht_protocol("sfp").episodes, pusht_protocol("sfp").max_steps) == (500, 100, 200)
-    assert (pusht_protocol("table1").first_seed, pusht_protocol("table1").episodes, pusht_protocol("table1").max_steps) == (100_000, 50, 300)
+    table1 = pusht_protocol("table1")
+    assert (table1.first_seed, table1.episodes, table1.max_steps) == (100_000, 50, 300)
     assert pusht_protocol("sfp", 7).episodes == 7 and pusht_protocol("sfp", 7).first_seed == 500
     assert pusht_protocol("sfp", first_seed=1000) == PushTProtocol(first_seed=1000, episodes=100, max_steps=200)
     with pytest.raises(ValueError, match="first_seed must be a non-negative integer"):

@@ -485,8 +485,8 @@ def test_full_pullback_also_slows_sliding_along_the_obstacle_and_normal_does_not
     x_e, j_e = x[0, sel].mean(0), jac[0, sel].mean(0)
     n = torch.nn.functional.normalize(x_e - centre, dim=0)
     ratios = {}
-    for name, direction in (("tangential", torch.nn.functional.normalize(torch.linalg.cross(n, torch.tensor([1.0, 0, 0], dtype=F64)), dim=0)),
-                            ("approach", -n)):
+    tangential = torch.nn.functional.normalize(torch.linalg.cross(n, torch.tensor([1.0, 0, 0], dtype=F64)), dim=0)
+    for name, direction in (("tangential", tangential), ("approach", -n)):
         v = torch.linalg.pinv(j_e) @ direction
         v = (v / v.norm())[None]
         for pullback in ("normal", "full"):

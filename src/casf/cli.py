@@ -105,7 +105,9 @@ def cmd_bench_barrier(args) -> None:
                        progress=None if args.no_progress else (lambda row: print(row, file=sys.stderr, flush=True)))
     print(format_table(rows))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='barrier-interacting-constraints', dtype='float64')}")
+        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="barrier-interacting-constraints",
+                            dtype="float64")
+        print(f"wrote {path}")
 
 
 def cmd_bench_arm_barrier(args) -> None:
@@ -189,7 +191,9 @@ def cmd_bench_pusht(args) -> None:
     if paired:
         print(format_paired(paired))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=protocol.first_seed, task='pusht', scenario=scenario.to_dict(), success_coverage=threshold, paired=paired)}")
+        path = write_report(args.json, rows, command=args.command_line, seed=protocol.first_seed, task="pusht", scenario=scenario.to_dict(),
+                            success_coverage=threshold, paired=paired)
+        print(f"wrote {path}")
     if args.plots:
         from casf.plots.pusht_figure import plot_pusht_rollouts
 
@@ -291,12 +295,15 @@ def cmd_bench_lasa_sweep(args) -> None:
         raise ValueError(f"lasa-sweep has grids for {', '.join(swept)}; got {', '.join(m for m in methods if m not in swept)}")
     rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
     for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
-        print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {'' if row['feasible'] else 'penetrates'} {row['params']}")
+        feasible = "" if row["feasible"] else "penetrates"
+        print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {feasible} {row['params']}")
     print("chosen (zero penetration on every training rollout, then the lowest mean masked F.D.):")
     for method, params in chosen.items():
         print(f"  {method}: {params}")
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='lasa-sweep', shapes=shapes, chosen=chosen, protocol=asdict(protocol), policy=config.to_dict())}")
+        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="lasa-sweep", shapes=shapes, chosen=chosen,
+                            protocol=asdict(protocol), policy=config.to_dict())
+        print(f"wrote {path}")
 
 
 def _sdf_config(args):
@@ -340,9 +347,11 @@ def cmd_bench_sdf(args) -> None:
               f"fit {metrics['fit_seconds']:.1f} s (labels {metrics['label_seconds']:.1f} s), 1e5 pts+grad {metrics['eval_ms_1e5']:.1f} ms"
               + (f", MPD exact {metrics['mpd_exact']:.2e} learned {metrics['mpd_learned']:.2e}" if scene == "u-shape" else ""))
         if args.plots:
-            print(f"wrote {plot_sdf(field, Path(args.plots) / f'sdf_{scene}.png', data.lo.numpy(), data.hi.numpy(), mesh, exact, title=scene)}")
+            figure = plot_sdf(field, Path(args.plots) / f"sdf_{scene}.png", data.lo.numpy(), data.hi.numpy(), mesh, exact, title=scene)
+            print(f"wrote {figure}")
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='neural-sdf', config=vars(_sdf_config(args)))}")
+        path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="neural-sdf", config=vars(_sdf_config(args)))
+        print(f"wrote {path}")
 
 
 def cmd_demo(args) -> None:
@@ -372,7 +381,8 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                              "the episode's start, needs --start-copies, and tracks a new start better)")
     parser.add_argument("--start-copies", type=int,
                         help="train also on N (default 0) copies of each demonstration whose start is displaced by N(0, σ²), the "
-                             "offset fading to 0 at the goal (observing (x, xdot): tracks a new start better, returns after a detour worse)")
+                             "offset fading to 0 at the goal (observing (x, xdot): tracks a new start better, returns after a detour "
+                             "worse)")
     parser.add_argument("--start-sigma", type=float, help="σ of --start-copies (normalised units, default 0.1)")
     parser.add_argument("--detour-copies", type=int,
                         help="train also on N (default 8) copies of each demonstration displaced by N(0, σ²) at a random phase, the "
@@ -468,7 +478,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     arm_barrier = bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
     arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
-    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape, casf-directional+escape+track and the same +slide)")
+    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape, "
+                                               "casf-directional+escape+track and the same +slide)")
     arm_barrier.add_argument("--rollouts", type=int, default=1000, help="random starts (those in contact are dropped)")
     arm_barrier.add_argument("--steps", type=int, default=80)
     arm_barrier.add_argument("--dt", type=float, default=0.02)
@@ -488,7 +499,8 @@ def build_parser() -> argparse.ArgumentParser:
     lasa.add_argument("--placement", choices=("demo", "prototype"),
                       help="demo (default): obstacle on the test demo (ours); prototype: the paper's fixed workspace fractions")
     lasa.add_argument("--tuning", choices=("train", "per-shape"),
-                      help="train (default): one rule from the training demos; per-shape: best setting on the test rollouts (test-set tuning)")
+                      help="train (default): one rule from the training demos; per-shape: best setting on the test rollouts "
+                           "(test-set tuning)")
     lasa.add_argument("--starts", type=int, help="rollouts per shape: the test start and seeded perturbations (0.05); default 10")
     add_lasa_arguments(lasa)
     lasa.set_defaults(func=cmd_bench_lasa)
@@ -519,7 +531,8 @@ def build_parser() -> argparse.ArgumentParser:
     pusht.add_argument("--data", help="pusht_cchi_v7_replay.zarr (default $CASF_PUSHT_ZARR): the success threshold")
     pusht.add_argument("--protocol", choices=("table1", "sfp"), default="table1",
                        help="table1: seeds 100000+, 300 steps, a scenario; sfp: no obstacle, seeds 500-599, 200 steps")
-    pusht.add_argument("--episodes", type=int, help="episodes from the protocol's first seed (default: the protocol's, 50 for table1, 100 for sfp)")
+    pusht.add_argument("--episodes", type=int,
+                       help="episodes from the protocol's first seed (default: the protocol's, 50 for table1, 100 for sfp)")
     pusht.add_argument("--first-seed", type=int, help="start at this seed instead of the protocol's (validation seeds, e.g. 1000)")
     pusht.add_argument("--margin", type=float, default=0.0,
                        help="extra clearance (px) of the shaped commands, for the agent's PD lag behind them")

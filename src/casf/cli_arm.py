@@ -110,7 +110,8 @@ def cmd_bench_arm(args) -> None:
     if paired:
         print(format_paired(paired))
     if args.json:
-        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task='arm', seeds=runs.seeds, paired=paired)}")
+        path = write_report(args.json, rows, command=args.command_line, seed=runs.seeds[0], task="arm", seeds=runs.seeds, paired=paired)
+        print(f"wrote {path}")
     if args.trajectories:
         print(f"wrote {save_trajectories(args.trajectories, robot, task, args.scenario, runs)}")
     if args.plots or args.video:
@@ -218,7 +219,8 @@ def add_arm_commands(sub, bench, train) -> None:
     _robot_and_task(arm_train)
     arm_train.add_argument("--demos", required=True, help="from `casf gen-demos`")
     arm_train.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
-    arm_train.add_argument("--steps", type=int, help="training steps (default: the task's recipe, 6,000 for the Panda shelf, 3,000 for the others)")
+    arm_train.add_argument("--steps", type=int,
+                           help="training steps (default: the task's recipe, 6,000 for the Panda shelf, 3,000 for the others)")
     arm_train.add_argument("--hidden", type=int)
     arm_train.add_argument("--time-budget", type=float, help="stop (checkpointed, resumable) after this many seconds")
     arm_train.add_argument("--resume", action="store_true")
@@ -235,7 +237,8 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.add_argument("--methods", help="comma-separated (default: all joint-space methods)")
     arm.add_argument("--margin", type=float, default=0.01, help="clearance (m) the shaped commands keep, for the tracking lag")
     arm.add_argument("--max-seeds", type=int, default=2000, help="seeds from 100,000 scanned for placements (default 2000)")
-    arm.add_argument("--track", type=float, help="the barrier variants' hand tracking τ in [0, 1] (default: the task's, casf.arm.handlers.TRACK)")
+    arm.add_argument("--track", type=float,
+                     help="the barrier variants' hand tracking τ in [0, 1] (default: the task's, casf.arm.handlers.TRACK)")
     arm.add_argument("--budget-ms", type=float, help=BUDGET_HELP + " (timing-dependent: the rows vary between runs)")
     arm.add_argument("--json")
     arm.add_argument("--plots", help="folder for the end-effector paths, the swept-robot overlays (and GIFs with --video)")

@@ -71,7 +71,8 @@ def place_obstacles(robot: Robot, task: str, scenario: str, seeds: list[int]) ->
     if scenario == "free":
         return [[] for _ in seeds]
     _, plans = expert_plans(robot, task, list(seeds))
-    placed = [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([SCENARIOS.index(PLACED_AS.get(scenario, scenario)), seed]))
+    stream = SCENARIOS.index(PLACED_AS.get(scenario, scenario))
+    placed = [_place(robot, scenario, torch.from_numpy(plan), np.random.default_rng([stream, seed]))
               for plan, seed in zip(plans, seeds)]
     if scenario != "body-avoidable":
         return placed

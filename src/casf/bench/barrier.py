@@ -218,6 +218,7 @@ def format_table(rows: list[dict]) -> str:
     lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         lines.append(f"| {r['scene']} | {r['mode']} | {r['speed']:g} | {r['margin']:g} | {r['min_clearance']:.2e} | "
-                     f"{r['rollouts_below_zero']} / {r['rollouts']} | {r['nonfinite']} | {r['moving_fraction']:.2f} | {r['mean_step_fraction']:.3f} | "
+                     f"{r['rollouts_below_zero']} / {r['rollouts']} | {r['nonfinite']} | {r['moving_fraction']:.2f} | "
+                     f"{r['mean_step_fraction']:.3f} | "
                      f"{r['p5_step_fraction']:.3f} |")
     return "\n".join(lines)

@@ -578,5 +578,6 @@ def run_lasa(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtoc
             runs.append(run)
             if plots is not None and test == folds[0]:
                 log(f"wrote {plot_lasa_shape(run, plots / f'lasa_{name}.png')}")
-            log(f"{name} (test demo {test}): " + ", ".join(f"{r['method']} mFD {r['masked_frechet']:.3f} MPD {r['mpd']:.3f}" for r in run.rows))
+            cells = ", ".join(f"{r['method']} mFD {r['masked_frechet']:.3f} MPD {r['mpd']:.3f}" for r in run.rows)
+            log(f"{name} (test demo {test}): {cells}")
     return runs

@@ -26,7 +26,8 @@ from casf.policy import SFPConfig
 
 def candidates() -> dict[str, list[dict]]:
     """The grid per method."""
-    barrier = [{"kappa": k, "alpha": a, "beta": b} for k, a, b in itertools.product((10.0, 20.0, 50.0), (0.05, 0.1, 0.2), (0.0, -0.3, -0.5, -0.8))]
+    barrier = [{"kappa": k, "alpha": a, "beta": b}
+               for k, a, b in itertools.product((10.0, 20.0, 50.0), (0.05, 0.1, 0.2), (0.0, -0.3, -0.5, -0.8))]
     return {
         "cbf": [{"gamma": g} for g in (1.0, 2.0, 5.0, 10.0, 20.0)],
         "casf": [{"kappa": k, "alpha": a, "beta": 0.0} for k, a in itertools.product((10.0, 20.0, 50.0), (5.0, 20.0))],
@@ -55,7 +56,8 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         for method in methods:
             for index, params in enumerate(grid[method]):
                 paths = run(make_handler(method, obstacles, **method_params(method, params, protocol)).float())
-                mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin) for s in range(len(starts))])
+                mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin)
+                                  for s in range(len(starts))])
                 mpd = max(max_penetration_depth(clearance(paths[:, s])) for s in range(len(starts)))
                 scores.setdefault((method, index), []).append((float(mfd), mpd))
         log(f"sweep: {name} done")

@@ -381,7 +381,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         reach = "—" if r["steps_to_success"] is None else f"{r['steps_to_success']:.0f}"
         lo, hi = r["success_ci95"]
-        lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} [{lo:.2f}, {hi:.2f}] | {r['coverage']:.3f} | {r['dp_score']:.3f} | "
+        lines.append(f"| {r['scenario']} | {r['method']} | {r['success_rate']:.3f} [{lo:.2f}, {hi:.2f}] | {r['coverage']:.3f} | "
+                     f"{r['dp_score']:.3f} | "
                      f"{r['path_length']:.0f} | {r['obstacle_contacts']:.2f} | {r['command_violations']:.2f} | "
                      f"{r['min_command_clearance']:.1f} | {reach} |")
     return "\n".join(lines)

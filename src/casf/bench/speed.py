@@ -120,7 +120,8 @@ def run_speed(
                     }
                     rows.append(row)
                     if progress:
-                        progress(f"{name:>22} D={dim} K={k:<3} B={batch:<6} {row['us_per_call']:10.1f} us/call {row['ns_per_sample']:10.1f} ns/sample")
+                        progress(f"{name:>22} D={dim} K={k:<3} B={batch:<6} {row['us_per_call']:10.1f} us/call "
+                                 f"{row['ns_per_sample']:10.1f} ns/sample")
     return rows
 
 
@@ -199,5 +200,6 @@ def format_table(rows: list[dict]) -> str:
     """A fixed-width table, one line per configuration, grouped by (D, K)."""
     lines = [f"{'method':>22} {'D':>2} {'K':>3} {'batch':>6} {'us/call':>10} {'ns/sample':>10}"]
     for r in sorted(rows, key=lambda r: (r["dim"], r["constraints"], r["method"], r["batch"])):
-        lines.append(f"{r['method']:>22} {r['dim']:>2} {r['constraints']:>3} {r['batch']:>6} {r['us_per_call']:>10.1f} {r['ns_per_sample']:>10.1f}")
+        lines.append(f"{r['method']:>22} {r['dim']:>2} {r['constraints']:>3} {r['batch']:>6} {r['us_per_call']:>10.1f} "
+                     f"{r['ns_per_sample']:>10.1f}")
     return "\n".join(lines)

@@ -48,7 +48,8 @@ def _mixture(n: int, surface: Tensor, lo: Tensor, hi: Tensor, g: torch.Generator
     """n/2 surface points perturbed by N(0, (σ·diag)²) for each σ of ``near_scales``, n/4 uniform; plus n/4 surface indices."""
     diag = float((hi - lo).norm())
     per_scale = n // (2 * len(near_scales))
-    near = [surface[torch.randint(len(surface), (per_scale,), generator=g)] + sigma * diag * torch.randn(per_scale, surface.shape[1], generator=g, dtype=surface.dtype)
+    near = [surface[torch.randint(len(surface), (per_scale,), generator=g)]
+            + sigma * diag * torch.randn(per_scale, surface.shape[1], generator=g, dtype=surface.dtype)
             for sigma in near_scales]
     margin = 0.1 * (hi - lo)
     uniform = lo - margin + (hi - lo + 2 * margin) * torch.rand(n // 4, surface.shape[1], generator=g, dtype=surface.dtype)
@@ -111,7 +112,8 @@ def samples_from_points(points, normals, n: int = 30_000, seed: int = 0) -> SDFS
     points = torch.as_tensor(np.asarray(points), dtype=torch.float64)
     normals = torch.as_tensor(np.asarray(normals), dtype=torch.float64)
     if points.ndim != 2 or len(points) == 0 or normals.shape != points.shape:
-        raise ValueError(f"need a non-empty (N, D) point set and normals of the same shape, got {tuple(points.shape)} and {tuple(normals.shape)}")
+        raise ValueError(f"need a non-empty (N, D) point set and normals of the same shape, got {tuple(points.shape)} and "
+                         f"{tuple(normals.shape)}")
     check_points(points, points.shape[1], "points")
     check_points(normals, points.shape[1], "normals")
     normals = normals / normals.norm(dim=-1, keepdim=True).clamp_min(1e-12)

@@ -205,7 +205,8 @@ def default_camera(model, qpos: np.ndarray | None = None, *, aspect: float = 4 /
     (``geom_aabb``) over all configurations, from the least distance d at which every box corner p lies in the
     view (image width / height = ``aspect``) with a margin of :data:`FRAMING`:
     |(p − lookat)·u| ≤ tan(fovy / 2) / FRAMING · ((p − lookat)·f + d) for the up axis u (for the right axis,
-    tan(fovy / 2) times ``aspect``), f the viewing direction. Returns ``{"lookat": [x, y, z], "distance": d, "azimuth": deg, "elevation": deg}``.
+    tan(fovy / 2) times ``aspect``), f the viewing direction. Returns
+    ``{"lookat": [x, y, z], "distance": d, "azimuth": deg, "elevation": deg}``.
     """
     mujoco = _mujoco()
     data = mujoco.MjData(model)

@@ -85,6 +85,7 @@ def plot_sdf(field: DistanceField, out: str | Path, lo, hi, mesh=None, exact_fie
             verts, faces, _, _ = marching_cubes(phi, 0.0, spacing=tuple((hi - lo) / 63))
             _surface(fig.add_subplot(2, 3, 5, projection="3d"), verts + lo, faces, "learned zero level set", "tab:blue")
         if mesh is not None:
-            _surface(fig.add_subplot(2, 3, 4, projection="3d"), np.asarray(mesh.vertices), np.asarray(mesh.faces), "ground-truth mesh", "tab:gray")
+            _surface(fig.add_subplot(2, 3, 4, projection="3d"), np.asarray(mesh.vertices), np.asarray(mesh.faces), "ground-truth mesh",
+                     "tab:gray")
     fig.suptitle(title or "neural SDF")
     return save_figure(fig, out, dpi=90)

@@ -88,7 +88,8 @@ class SFPConfig:
         if not 0.0 <= self.ema_max_decay < 1.0:
             raise ValueError(f"SFPConfig.ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
         self.displaced_obs = tuple(int(i) for i in self.displaced_obs)
-        if self.displaced_obs and (len(self.displaced_obs) != self.action_dim or not all(0 <= i < self.obs_dim for i in self.displaced_obs)):
+        in_range = all(0 <= i < self.obs_dim for i in self.displaced_obs)
+        if self.displaced_obs and (len(self.displaced_obs) != self.action_dim or not in_range):
             raise ValueError(f"SFPConfig.displaced_obs must name {self.action_dim} observation features in [0, {self.obs_dim}) "
                              f"(one per action dimension), got {self.displaced_obs}")
         if self.encoder not in ENCODERS:
@@ -99,7 +100,8 @@ class SFPConfig:
         if not isinstance(self.aux_dim, int) or self.aux_dim < 0:
             raise ValueError(f"SFPConfig.aux_dim must be a non-negative integer, got {self.aux_dim!r}")
         if self.aux_dim and self.encoder != "image":
-            raise ValueError(f"SFPConfig.aux_dim needs the image encoder (auxiliary targets regress image features), got encoder {self.encoder!r}")
+            raise ValueError(f"SFPConfig.aux_dim needs the image encoder (auxiliary targets regress image features), "
+                             f"got encoder {self.encoder!r}")
         if not self.aux_weight >= 0:
             raise ValueError(f"SFPConfig.aux_weight must be >= 0, got {self.aux_weight}")
         if self.integrator not in STEPPERS:

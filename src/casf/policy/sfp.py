@@ -77,7 +77,8 @@ class StreamingFlowPolicy(FlowController):
         a, target = stabilising_flow_sample(chunk_n, t, noise, self.config.gain, self.config.sigma0)
         if self.config.displaced_obs:  # observe the displacement a(0) − ξ(0) the flow starts from
             shift = self.config.sigma0 * noise * self.action_normalizer.scale(chunk)  # (B, D), physical units
-            obs = obs.index_add(-1, torch.tensor(self.config.displaced_obs, device=obs.device), shift.unsqueeze(1).expand(-1, obs.shape[1], -1))
+            features = torch.tensor(self.config.displaced_obs, device=obs.device)
+            obs = obs.index_add(-1, features, shift.unsqueeze(1).expand(-1, obs.shape[1], -1))
         obs_n = self.obs_normalizer.normalize(obs)
         features, aux = self.net.encoder.encode(obs_n) if self.config.aux_dim else (self.net.encoder(obs_n), None)
         loss = nn.functional.mse_loss(self.net.flow(a, t, features), target)

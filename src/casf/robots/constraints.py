@@ -65,7 +65,8 @@ class RobotConstraints(nn.Module):
             local, link, moves, lever = robot.point_local, robot.point_link, robot.point_moves, robot.point_lever
             offset = robot.point_radius if inflate else torch.zeros_like(lever)
         else:
-            local, link, moves, lever = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([robot.ee_index]), robot.ee_moves[None], robot.ee_lever
+            local, link = torch.zeros(1, 3, dtype=torch.float64), torch.tensor([robot.ee_index])
+            moves, lever = robot.ee_moves[None], robot.ee_lever
             offset = torch.zeros(1, dtype=torch.float64)
         self.register_buffer("local", local.clone())
         self.register_buffer("link", link.clone())

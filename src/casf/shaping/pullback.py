@@ -108,8 +108,8 @@ class PullbackCASF(CASF):
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
                  beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
                  limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
-                 pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0, gate_width: float = 0.1,
-                 tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
+                 pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0,
+                 gate_width: float = 0.1, tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
         if pullback not in PULLBACKS:
