@@ -26,6 +26,7 @@ from casf.shaping import CASF
 
 METHODS = ("none", "projection", "cbf", "casf", "casf-barrier", "casf-directional")
 ROBOT_METHODS = ("none", "ee-casf", "projection", "cbf", "casf", "casf-barrier", "casf-directional")
+BARRIER_METHODS = ("casf-barrier", "casf-directional")  # the methods on the barrier schedule (α = α0 / d, α0 a length)
 
 
 def make_handler(name: str, fields: DistanceField | Sequence[DistanceField], robot=None, **overrides) -> ConstraintHandler:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from casf.handler import ConstraintHandler
-from casf.methods import make_handler
+from casf.methods import BARRIER_METHODS, make_handler
 from casf.robots.robot import Robot
 from casf.robots.scene import scene_fields
 
@@ -66,7 +66,7 @@ ESCAPE = 6.0
 def method_params(robot: str, task: str, method: str, track: float | None = None) -> dict:
     """The parameters ``method`` runs with on ``robot``'s ``task`` (beyond make_handler's defaults), as chosen above;
     ``track`` overrides the hand tracking's τ."""
-    if method not in ("casf-barrier", "casf-directional"):
+    if method not in BARRIER_METHODS:
         return {}
     chosen = TRACK.get(robot, {}).get(task, 0.0) if track is None else float(track)
     return {"escape": ESCAPE, "anticipate": ANTICIPATE[task], "alpha": BARRIER_ALPHA[task], "track": chosen, "slide": True}

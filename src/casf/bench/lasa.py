@@ -40,7 +40,7 @@ from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
 from casf.handler import ConstraintHandler
-from casf.methods import make_handler
+from casf.methods import BARRIER_METHODS, make_handler
 from casf.policy import FlowController, PolicyEnsemble, SFPConfig, StreamingFlowPolicy, load_policy, save_policy, train_policy
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
@@ -135,11 +135,8 @@ METHOD_PARAMS: dict[str, dict] = {
 TUNING_GRIDS = {
     "cbf": [{"gamma": g} for g in (0.5, 1.0, 5.0, 10.0, 20.0, 50.0)],
     "casf": [{"kappa": 50.0, "alpha": a, "beta": 0.0} for a in (1.0, 5.0, 10.0, 20.0, 30.0, 50.0)],
-    **{m: [{**METHOD_PARAMS[m], "alpha": a} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)] for m in ("casf-barrier", "casf-directional")},
+    **{m: [{**METHOD_PARAMS[m], "alpha": a} for a in (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)] for m in BARRIER_METHODS},
 }
-
-
-BARRIER_METHODS = ("casf-barrier", "casf-directional")
 
 
 def method_params(method: str, params: dict, protocol: LasaProtocol) -> dict:

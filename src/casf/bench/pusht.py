@@ -42,7 +42,7 @@ from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields
 from casf.eval import stats
 from casf.fields import Union
 from casf.handler import ConstraintHandler
-from casf.methods import make_handler
+from casf.methods import BARRIER_METHODS, make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
 
 OBSERVATIONS = ("state", "image")
@@ -219,7 +219,7 @@ def pixel_params(method: str, params: dict, scale: float) -> dict:
     for key, power in SCALES.items():
         if key in out:
             out[key] = out[key] * scale**power
-    if method in ("casf-barrier", "casf-directional") and "alpha" in out:
+    if method in BARRIER_METHODS and "alpha" in out:
         out["alpha"] = out["alpha"] * scale  # α0 is a length
     return out
 
