@@ -45,6 +45,9 @@ from casf.cli import main
     (["bench", "lasa", "--methods", ",", "--quick"], "no method named in ','"),
     (["bench", "lasa-sweep", "--methods", "none", "--quick"],
      "lasa-sweep has grids for cbf, casf, casf-barrier, casf-directional; got none"),
+    (["bench", "lasa-sweep", "--folds", "5,x", "--quick"], "--folds must be comma-separated >= 0 integers, got '5,x'"),
+    (["bench", "lasa-sweep", "--folds", "6", "--quick"],
+     "a validation fold must be one of the training demonstrations (0, 1, 2, 3, 4, 5), got 6"),
     (["bench", "lasa", "--json", ".", "--quick"], "--json '.' is a directory; give a file"),
     (["bench", "lasa", "--cache", sys.executable, "--quick"], "is a file; give a folder"),
     # an OSError from the user's path: one line too

@@ -347,3 +347,56 @@ def test_tracking_references_move_the_training_demonstrations_to_the_start():
             for m in ("none", "casf-barrier")]
     table = format_table(rows)
     assert "(best demo, oracle)" in table and "(demos' mean)" in table and "(geometry floor)" in table
+
+
+def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatch, tmp_path):
+    """lasa-sweep --folds 5,4: each fold's policy trains without its demonstration and is rolled out from that
+    demonstration's start and perturbations, the obstacle on its path; without folds, the test fold's policy from the
+    training demonstrations' starts. The chosen setting is the feasible one of the lowest score; a fold outside the
+    training demonstrations is refused before anything trains."""
+    import casf.bench.lasa_sweep as lasa_sweep
+    from casf.bench.lasa import clearance_function, lasa_config
+    from casf.eval.metrics import arc_length_resample
+    from casf.methods import make_handler
+
+    trained, seen, starts = [], [], []  # the protocols policies were asked for; (starts, clearance at the obstacle's centre) per rollout
+    centre = {}
+
+    def policy(shape, protocol, config, cache, progress):
+        trained.append(protocol)
+        centre["now"] = arc_length_resample(shape.demos[protocol.test_demo].numpy(), 201)[100][None]
+        return _ConstantField([0.4, 0.4])
+
+    def handler(method, obstacles, **params):
+        seen.append(float(clearance_function(obstacles)(centre["now"])[0]))
+        return make_handler(method, obstacles, **params)
+
+    def rollout(policy, handler, s, *args, real=lasa_sweep.rollout):
+        starts.append(s.clone())
+        return real(policy, handler, s, *args)
+
+    monkeypatch.setattr(lasa_sweep, "shape_policy", policy)
+    monkeypatch.setattr(lasa_sweep, "make_handler", handler)
+    monkeypatch.setattr(lasa_sweep, "rollout", rollout)
+
+    protocol, shape = LasaProtocol(starts=3, budget_factor=0.05), load_lasa("Line")
+    config = lasa_config(protocol)
+    rows, chosen = lasa_sweep.sweep(["Line"], ["cbf"], protocol, config, tmp_path, progress=False, log=lambda _: None, folds=[5, 4])
+    assert [(p.train_demos, p.test_demo) for p in trained] == [((0, 1, 2, 3, 4), 5), ((0, 1, 2, 3, 5), 4)]
+    per_fold = 1 + len(lasa_sweep.candidates()["cbf"])  # the unshaped rollouts, then every candidate's
+    assert len(starts) == 2 * per_fold and seen == pytest.approx([-protocol.obstacle_radius] * (2 * (per_fold - 1)))
+    for i, fold in enumerate([5, 4]):
+        expected = perturbed_starts(shape, lasa_sweep.validation_fold(protocol, fold), config.seed)
+        assert torch.equal(expected[0], shape.demos[fold][0].float())
+        assert all(torch.equal(s, expected) for s in starts[i * per_fold:(i + 1) * per_fold])
+    best = min([r for r in rows if r["feasible"]] or rows, key=lambda r: r["masked_frechet"])
+    assert len(rows) == per_fold - 1 and chosen == {"cbf": best["params"]}
+
+    trained.clear()
+    starts.clear()
+    lasa_sweep.sweep(["Line"], ["cbf"], protocol, config, tmp_path, progress=False, log=lambda _: None)
+    assert trained == [protocol]
+    assert torch.equal(starts[0], torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float())
+    with pytest.raises(ValueError, match=r"a validation fold must be one of the training demonstrations \(0, 1, 2, 3, 4, 5\), got 6"):
+        lasa_sweep.sweep(["Line"], ["cbf"], protocol, config, tmp_path, folds=[5, 6])
+    assert len(trained) == 1  # refused before the first fold trained

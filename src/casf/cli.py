@@ -15,14 +15,15 @@ from casf.cli_arm import add_arm_commands, note_resume
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
-def _ints(text: str, option: str) -> list[int]:
-    """Positive integers from "a,b" (a batch size, a dimension, a count); anything else names the option."""
+def _ints(text: str, option: str, least: int = 1) -> list[int]:
+    """Integers >= ``least`` from "a,b" (a batch size, a count; with least 0 an index); anything else names the option."""
     try:
         values = [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
         values = []
-    if not values or min(values) < 1:
-        raise ValueError(f"{option} must be comma-separated positive integers, got {text!r}")
+    if not values or min(values) < least:
+        kind = "positive" if least == 1 else f">= {least}"
+        raise ValueError(f"{option} must be comma-separated {kind} integers, got {text!r}")
     return values
 
 
@@ -293,16 +294,19 @@ def cmd_bench_lasa_sweep(args) -> None:
     methods = parse_methods(args.methods or ",".join(swept))
     if any(m not in swept for m in methods):
         raise ValueError(f"lasa-sweep has grids for {', '.join(swept)}; got {', '.join(m for m in methods if m not in swept)}")
-    rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress)
+    folds = _ints(args.folds, "--folds", least=0) if args.folds else []
+    rows, chosen = sweep(shapes, methods, protocol, config, cache, progress=not args.no_progress, folds=folds)
     for row in sorted(rows, key=lambda r: (r["method"], r["masked_frechet"])):
         feasible = "" if row["feasible"] else "penetrates"
         print(f"{row['method']:>17} {row['masked_frechet']:8.4f} mpd {row['mpd']:.4f} {feasible} {row['params']}")
-    print("chosen (zero penetration on every training rollout, then the lowest mean masked F.D.):")
+    where = (f"rollouts from the held-out starts of validation folds {', '.join(map(str, folds))}" if folds
+             else "rollouts from the training demonstrations' starts")
+    print(f"chosen (zero penetration on every one of the {where}, then the lowest mean masked F.D.):")
     for method, params in chosen.items():
         print(f"  {method}: {params}")
     if args.json:
         path = write_report(args.json, rows, command=args.command_line, seed=args.seed, task="lasa-sweep", shapes=shapes, chosen=chosen,
-                            protocol=asdict(protocol), policy=config.to_dict())
+                            folds=folds, protocol=asdict(protocol), policy=config.to_dict())
         print(f"wrote {path}")
 
 
@@ -509,6 +513,10 @@ def build_parser() -> argparse.ArgumentParser:
     lasa_sweep.add_argument("--shapes", help="comma-separated LASA shapes (default: the paper's 9)")
     lasa_sweep.add_argument("--methods", help="comma-separated methods (default: cbf,casf,casf-barrier,casf-directional)")
     lasa_sweep.add_argument("--json", help="write every candidate's score here")
+    lasa_sweep.add_argument("--folds", metavar="I,J",
+                            help="score on validation folds instead: per training demonstration I a policy trained on the "
+                                 "others, rolled out from I's start and its perturbations with the obstacle on I's path "
+                                 "(the test condition without the test demonstration; e.g. 5,4)")
     add_lasa_arguments(lasa_sweep)
     lasa_sweep.set_defaults(func=cmd_bench_lasa_sweep)
 

@@ -1,27 +1,43 @@
 """`casf bench lasa-sweep`: choose each method's hyper-parameters by one rule, on training data only.
 
-Rule: for every candidate setting, roll out from the starts of the *training*
-demonstrations (0–5) of every shape with the shape's default obstacle; keep the
-settings with zero penetration on every rollout (all of a method's settings if
-none has); among those, take the lowest mean masked Fréchet distance to the
-unshaped rollouts. The test demonstration is never looked at.
+Rule: for every candidate setting, roll out on every shape; keep the settings with zero penetration
+on every rollout (all of a method's settings if none has); among those, take the lowest mean masked
+Fréchet distance to the unshaped rollouts. The test demonstration is never rolled out from. Where:
+
+- by default from the starts of the *training* demonstrations (0–5), the shape's default obstacle
+  (on the test demonstration's path), the test fold's policy;
+- with ``folds``, on validation folds: for each fold f among the training demonstrations a policy
+  trained on the others, rolled out from f's start and its seeded perturbations with the obstacle
+  on f's path — the test condition, without the test demonstration.
 """
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from casf.bench.lasa import LasaProtocol, clearance_function, default_obstacles, method_params, rollout, shape_policy
-from casf.data.lasa import load_lasa
+from casf.bench.lasa import (
+    METHOD_PARAMS,
+    LasaProtocol,
+    clearance_function,
+    default_obstacles,
+    method_params,
+    perturbed_starts,
+    rollout,
+    shape_policy,
+)
+from casf.data.lasa import LasaShape, load_lasa
 from casf.eval.metrics import masked_frechet, max_penetration_depth
 from casf.fields.spec import field_from_spec
 from casf.methods import make_handler
-from casf.policy import SFPConfig
+from casf.policy import FlowController, SFPConfig
 
 
 def candidates() -> dict[str, list[dict]]:
@@ -36,30 +52,62 @@ def candidates() -> dict[str, list[dict]]:
     }
 
 
+def validation_fold(protocol: LasaProtocol, fold: int) -> LasaProtocol:
+    """The protocol that holds out training demonstration ``fold`` in place of the test demonstration."""
+    if fold not in protocol.train_demos:
+        raise ValueError(f"a validation fold must be one of the training demonstrations {protocol.train_demos}, got {fold}")
+    return replace(protocol, train_demos=tuple(i for i in protocol.train_demos if i != fold), test_demo=fold)
+
+
+def _scenes(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, folds: Sequence[int],
+            progress: bool) -> Iterator[tuple[FlowController, list, Tensor, Tensor, int]]:
+    """(policy, obstacles, starts (S, 2), goal (2,), the demonstration's length) of each rollout batch the sweep scores
+    on one shape."""
+    if not folds:
+        obstacles = [field_from_spec(s) for s in default_obstacles(shape, protocol)]
+        starts = torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float()
+        goal, steps = shape.demos[protocol.train_demos[0]][-1].float(), len(shape.demos[0])
+        yield shape_policy(shape, protocol, config, cache, progress), obstacles, starts, goal, steps
+        return
+    for fold in folds:
+        held_out = validation_fold(protocol, fold)
+        obstacles = [field_from_spec(s) for s in default_obstacles(shape, held_out)]
+        starts, goal = perturbed_starts(shape, held_out, config.seed), shape.demos[fold][-1].float()
+        yield shape_policy(shape, held_out, config, cache, progress), obstacles, starts, goal, len(shape.demos[fold])
+
+
+def _rollouts(policy: FlowController, handler, starts: Tensor, dt: float, steps: int, goal: Tensor, protocol: LasaProtocol) -> np.ndarray:
+    """Positions (steps + 1, S, 2) of the protocol's closed-loop rollouts from ``starts``."""
+    return rollout(policy, handler, starts, dt, steps, goal, protocol.goal_tolerance, protocol.observation,
+                   protocol.commanded_velocity).numpy()
+
+
 def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol, config: SFPConfig, cache: Path,
-          progress: bool = True, log: Callable[[str], None] = print) -> tuple[list[dict], dict[str, dict]]:
-    """Rows {"method", "params", "masked_frechet", "mpd", "feasible"} per candidate, and the chosen params per method."""
+          progress: bool = True, log: Callable[[str], None] = print, folds: Sequence[int] = ()) -> tuple[list[dict], dict[str, dict]]:
+    """Rows {"method", "params", "masked_frechet", "mpd", "feasible"} per candidate, and the chosen params per method.
+
+    A candidate runs as the benchmark would run it (with :data:`~casf.bench.lasa.METHOD_PARAMS`' other settings,
+    the barrier's float32 margin); its score is the mean over shapes (and ``folds``) of the mean masked F.D. over
+    the starts."""
     grid = candidates()
+    for fold in folds:
+        validation_fold(protocol, fold)  # every fold checked before anything trains
     scores: dict[tuple[str, int], list[tuple[float, float]]] = {}
     for name in shapes:
         shape = load_lasa(name, protocol.downsample)
-        policy = shape_policy(shape, protocol, config, cache, progress)
-        obstacles = [field_from_spec(s) for s in default_obstacles(shape, protocol)]
-        clearance = clearance_function(obstacles)
-
-        starts = torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float()
-        goal = shape.demos[protocol.train_demos[0]][-1].float()
-        steps = int(round(protocol.budget_factor * len(shape.demos[0])))
-        run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
-                                      protocol.observation, protocol.commanded_velocity).numpy()
-        unshaped = run(None)
-        for method in methods:
-            for index, params in enumerate(grid[method]):
-                paths = run(make_handler(method, obstacles, **method_params(method, params, protocol)).float())
-                mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin)
-                                  for s in range(len(starts))])
-                mpd = max(max_penetration_depth(clearance(paths[:, s])) for s in range(len(starts)))
-                scores.setdefault((method, index), []).append((float(mfd), mpd))
+        for policy, obstacles, starts, goal, length in _scenes(shape, protocol, config, cache, folds, progress):
+            clearance = clearance_function(obstacles)
+            steps = round(protocol.budget_factor * length)
+            run = partial(_rollouts, policy, starts=starts, dt=shape.dt, steps=steps, goal=goal, protocol=protocol)
+            unshaped = run(None)
+            for method in methods:
+                for index, params in enumerate(grid[method]):
+                    full = method_params(method, {**METHOD_PARAMS[method], **params}, protocol)  # as the benchmark runs it
+                    paths = run(make_handler(method, obstacles, **full).float())
+                    mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin)
+                                      for s in range(len(starts))])
+                    mpd = max(max_penetration_depth(clearance(paths[:, s])) for s in range(len(starts)))
+                    scores.setdefault((method, index), []).append((float(mfd), mpd))
         log(f"sweep: {name} done")
     rows, chosen = [], {}
     for method in methods:
