@@ -18,6 +18,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import replace
 from functools import partial
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -59,21 +60,31 @@ def validation_fold(protocol: LasaProtocol, fold: int) -> LasaProtocol:
     return replace(protocol, train_demos=tuple(i for i in protocol.train_demos if i != fold), test_demo=fold)
 
 
+class Scene(NamedTuple):
+    """One batch of rollouts the sweep scores: a policy, the obstacles, starts (S, 2), the goal (2,), and the length
+    of the demonstration the rollout budget is measured in."""
+
+    policy: FlowController
+    obstacles: list
+    starts: Tensor
+    goal: Tensor
+    length: int
+
+
 def _scenes(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, folds: Sequence[int],
-            progress: bool) -> Iterator[tuple[FlowController, list, Tensor, Tensor, int]]:
-    """(policy, obstacles, starts (S, 2), goal (2,), the demonstration's length) of each rollout batch the sweep scores
-    on one shape."""
+            progress: bool) -> Iterator[Scene]:
+    """The scenes of one shape: the training starts with the test fold's policy, or one per validation fold."""
     if not folds:
-        obstacles = [field_from_spec(s) for s in default_obstacles(shape, protocol)]
-        starts = torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float()
-        goal, steps = shape.demos[protocol.train_demos[0]][-1].float(), len(shape.demos[0])
-        yield shape_policy(shape, protocol, config, cache, progress), obstacles, starts, goal, steps
+        yield Scene(shape_policy(shape, protocol, config, cache, progress),
+                    [field_from_spec(s) for s in default_obstacles(shape, protocol)],
+                    torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float(),
+                    shape.demos[protocol.train_demos[0]][-1].float(), len(shape.demos[0]))
         return
     for fold in folds:
         held_out = validation_fold(protocol, fold)
-        obstacles = [field_from_spec(s) for s in default_obstacles(shape, held_out)]
-        starts, goal = perturbed_starts(shape, held_out, config.seed), shape.demos[fold][-1].float()
-        yield shape_policy(shape, held_out, config, cache, progress), obstacles, starts, goal, len(shape.demos[fold])
+        yield Scene(shape_policy(shape, held_out, config, cache, progress),
+                    [field_from_spec(s) for s in default_obstacles(shape, held_out)],
+                    perturbed_starts(shape, held_out, config.seed), shape.demos[fold][-1].float(), len(shape.demos[fold]))
 
 
 def _rollouts(policy: FlowController, handler, starts: Tensor, dt: float, steps: int, goal: Tensor, protocol: LasaProtocol) -> np.ndarray:
