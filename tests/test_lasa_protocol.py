@@ -359,7 +359,9 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
     from casf.eval.metrics import arc_length_resample
     from casf.methods import make_handler
 
-    trained, seen, starts = [], [], []  # the protocols policies were asked for; (starts, clearance at the obstacle's centre) per rollout
+    # the protocols policies were asked for; per handler its obstacles' clearance at the held-out path's midpoint and
+    # its parameters; per rollout its starts
+    trained, seen, built, starts = [], [], [], []
     centre = {}
 
     def policy(shape, protocol, config, cache, progress):
@@ -369,6 +371,7 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
 
     def handler(method, obstacles, **params):
         seen.append(float(clearance_function(obstacles)(centre["now"])[0]))
+        built.append(params)
         return make_handler(method, obstacles, **params)
 
     def rollout(policy, handler, s, *args, real=lasa_sweep.rollout):
@@ -400,3 +403,9 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
     with pytest.raises(ValueError, match=r"a validation fold must be one of the training demonstrations \(0, 1, 2, 3, 4, 5\), got 6"):
         lasa_sweep.sweep(["Line"], ["cbf"], protocol, config, tmp_path, folds=[5, 6])
     assert len(trained) == 1  # refused before the first fold trained
+
+    # a candidate runs with the rule's other settings, as the benchmark runs it: the barrier keeps its float32 margin
+    built.clear()
+    monkeypatch.setattr(lasa_sweep, "candidates", lambda: {"casf-barrier": [{"kappa": 20.0, "alpha": 0.2, "beta": 0.0}]})
+    lasa_sweep.sweep(["Line"], ["casf-barrier"], protocol, config, tmp_path, progress=False, log=lambda _: None, folds=[5])
+    assert built == [{"kappa": 20.0, "alpha": 0.2, "beta": 0.0, "margin": METHOD_PARAMS["casf-barrier"]["margin"]}]
