@@ -143,3 +143,26 @@ def test_video_has_one_frame_per_pose(scene, tmp_path, monkeypatch):
         write_video(model, frames, tmp_path / "rollout.mp4")
     with pytest.raises(ValueError, match=r"\.gif or \.mp4"):
         write_video(model, frames, tmp_path / "rollout.avi")
+
+
+def test_the_arm_benchmark_pictures_show_the_episode_where_the_unshaped_policy_collides(scene, tmp_path):
+    """plot_arm_rollouts (`casf bench arm --plots`): the end-effector figure and one swept render per method, of the
+    first episode in which "none" collides."""
+    from types import SimpleNamespace
+
+    from casf.plots.arm_rollouts import plot_arm_rollouts, shown_episode
+
+    mj_scene, robot = scene
+    q = trajectory(scene, 4)[:, mj_scene.qpos]  # (4, 7) joint rows
+    ee = np.linspace([0.3, 0.0, 0.4], [0.5, -0.3, 0.5], 4)
+
+    def episode(clearance):
+        return SimpleNamespace(q=q, ee=ee, clearance=np.array(clearance))
+
+    runs = SimpleNamespace(seeds=[3, 4], obstacles=[[SPHERE], [SPHERE]], reference=[episode([0.2]), episode([0.2])],
+                           results={"none": [episode([0.1]), episode([-0.01])], "casf-barrier": [episode([0.1]), episode([0.05])]})
+    assert shown_episode(runs) == 1 and shown_episode(SimpleNamespace(results={})) == 0
+    figures = list(plot_arm_rollouts(robot, "hammer", "body", runs, tmp_path / "figs"))
+    stem = "arm_panda_hammer_body"
+    assert [f.name for f in figures] == [f"{stem}_ee.png", f"{stem}_none_swept.png", f"{stem}_casf-barrier_swept.png"]
+    assert all(iio.imread(f).std() > 5 for f in figures)  # drawn, not blank

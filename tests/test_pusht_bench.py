@@ -183,3 +183,22 @@ def test_image_encoder_runs_on_real_frames_and_round_trips(tmp_path):
     assert torch.equal(load_policy(save_policy(policy, tmp_path / "p.safetensors")).predict(obs, obs[:, -1, :2]), actions)
     crops = random_crops(torch.arange(2 * 3 * 10 * 10.0).reshape(2, 3, 10, 10), 4, torch.Generator().manual_seed(0))
     assert crops.shape == (2, 3, 4, 4) and crops[0, 0, 0, 1] - crops[0, 0, 0, 0] == 1  # contiguous windows
+
+
+def test_the_pictures_show_every_methods_first_episode(tiny_policy, tmp_path):
+    """`casf bench pusht --plots DIR --video`: a panel per method of its first episode, and that episode re-run as a GIF."""
+    import imageio.v3 as iio
+
+    from casf.bench.pusht import PushTProtocol, run_pusht
+    from casf.envs.pusht import default_scenario
+    from casf.plots.pusht_figure import plot_pusht_rollouts, write_rollout_gifs
+
+    policy, _ = tiny_policy
+    scenario, protocol, methods = default_scenario("circle"), PushTProtocol(episodes=1, max_steps=6), ["none", "casf-barrier"]
+    rows, episodes = run_pusht(policy, scenario, "circle", methods, protocol, 0.77, log=lambda _: None)
+    figure = iio.imread(plot_pusht_rollouts(episodes, scenario, tmp_path / "figs" / "pusht_circle.png", rows))
+    assert figure.ndim == 3 and figure.std() > 5  # drawn, not blank
+    gifs = write_rollout_gifs(policy, episodes, scenario, methods, tmp_path / "figs", "circle", protocol, 0.77)
+    assert [g.name for g in gifs] == ["pusht_circle_none.gif", "pusht_circle_casf-barrier.gif"]
+    frames = iio.imread(gifs[1], index=None)  # (T, H, W, C): the re-run episode, 4× upscaled
+    assert frames.shape[0] == episodes["casf-barrier"][0]["steps"] + 1 and frames.shape[1] % 4 == 0

@@ -532,3 +532,19 @@ def test_any_mjcf_loads_with_slides_primitives_and_unlimited_joints(tmp_path):
     assert torch.allclose(jac[0, :, :, 0], torch.tensor([1.0, 0.0, 0.0], dtype=F64).expand(toy.num_points, 3))  # the slide
     shaper = PullbackCASF(toy, [Sphere([0.3, 0.0, 0.45], 0.05)], schedule="barrier")
     assert torch.isfinite(shaper(q, torch.randn(5, 3, dtype=F64))).all()
+
+
+def test_the_robot_figure_puts_its_obstacle_just_above_the_elbow(tmp_path):
+    """`casf plot robot`: the sphere sits 1 cm above the elbow link's highest covering sphere, and the figure is drawn."""
+    import imageio.v3 as iio
+
+    from casf.plots.robot_figure import elbow_obstacle, plot_robot
+
+    robot = Robot.load("panda")
+    centre, elbow = elbow_obstacle(robot, 0.05)
+    sel = robot.point_link == elbow
+    points = robot.body_points(robot.home[None])[0][sel]
+    gaps = (points - centre).norm(dim=-1) - robot.point_radius[sel] - 0.05
+    assert float(gaps.min()) == pytest.approx(0.01, abs=1e-6) and float(centre[2]) > float(points[:, 2].max())
+    image = iio.imread(plot_robot("panda", tmp_path / "panda.png"))
+    assert image.ndim == 3 and image.std() > 5
