@@ -118,3 +118,42 @@ def test_sdf_figures_are_written(tmp_path, sphere_fit):
     assert out.stat().st_size > 10_000
     flat = NeuralSDF(2, hidden=8, depth=1)
     assert plot_sdf(flat, tmp_path / "u.png", [-0.5, -0.5], [0.5, 0.5], exact_field=u_shape(), resolution=30).is_file()
+
+
+def test_every_scene_source_is_labelled_by_its_exact_geometry(tmp_path):
+    """`scene:<name>` sources and mesh files: the box scene's labels, from trimesh's closest points and containment, equal
+    the box's analytic signed distance; the sphere scene and the U shape are labelled by their exact fields; a mesh file
+    and a point cloud of the same object load through the same door."""
+    import trimesh
+
+    from casf.bench.sdf import load_source
+    from casf.bench.sdf_scenes import MESH_SCENES, SCENES, scene_mesh
+
+    def box_sdf(x, half):  # the analytic signed distance of an axis-aligned box centred at 0
+        q = x.abs() - half
+        return q.clamp_min(0).norm(dim=-1) + q.max(dim=-1).values.clamp_max(0)
+
+    half = torch.tensor([0.3, 0.2, 0.15], dtype=torch.float64)
+    samples, mesh, exact = load_source("scene:box", 2000, 0)
+    assert exact is None and mesh.is_watertight and (samples.distances < 0).any() and (samples.distances > 0).any()
+    torch.testing.assert_close(samples.distances.double(), box_sdf(samples.points.double(), half), atol=1e-6, rtol=0)
+    samples, mesh, exact = load_source("scene:sphere", 500, 0)  # labelled by its exact field: ‖x‖ − 0.4
+    assert mesh is None and exact is not None
+    torch.testing.assert_close(samples.distances.double(), samples.points.double().norm(dim=-1) - 0.4, atol=1e-6, rtol=0)
+    samples, mesh, exact = load_source("scene:u-shape", 500, 0)  # 2-D: 0.1 deep in a wall, 0.25 clear in the notch
+    assert samples.points.shape[1] == 2 and mesh is None
+    wall, notch = exact(torch.tensor([[-0.4, 0.0], [0.0, 0.2]])).tolist()
+    assert (wall, notch) == pytest.approx((-0.1, 0.25))
+    assert all(scene_mesh(name).is_watertight for name in MESH_SCENES) and set(MESH_SCENES) < set(SCENES)
+
+    scene_mesh("box").export(tmp_path / "box.stl")
+    from_file, mesh, _ = load_source(str(tmp_path / "box.stl"), 500, 0)
+    assert isinstance(mesh, trimesh.Trimesh)
+    torch.testing.assert_close(from_file.distances.double(), box_sdf(from_file.points.double(), half), atol=1e-6, rtol=0)
+    points, faces = trimesh.sample.sample_surface(scene_mesh("box"), 4000, seed=0)
+    np.savez(tmp_path / "cloud.npz", points=points, normals=scene_mesh("box").face_normals[faces])
+    cloud, _, _ = load_source(str(tmp_path / "cloud.npz"), 500, 0)
+    inside = box_sdf(cloud.points.double(), half) < -0.02
+    assert bool((cloud.distances[inside] < 0).all())  # the normals give the inside its sign
+    with pytest.raises(ValueError, match="no such file"):
+        load_source(str(tmp_path / "nowhere.stl"), 10, 0)
