@@ -14,6 +14,7 @@ from casf.bench.lasa import (
     perturbed_starts,
     policy_cache_path,
 )
+from casf.bench.lasa_sweep import validation_fold
 from casf.data.lasa import detour_copies, load_lasa, start_offset_copies
 from casf.handler import ConstraintHandler
 from casf.policy import FlowController, SFPConfig
@@ -122,6 +123,13 @@ def test_bad_protocol_values_are_errors():
     for bad in (0.5, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="restore_speed must be a finite factor >= 1"):
             LasaProtocol(restore_speed=bad)
+    for bad in ((), (0, 0), (-1, 2)):
+        with pytest.raises(ValueError, match="train_demos must name distinct demonstrations"):
+            LasaProtocol(train_demos=bad)
+    with pytest.raises(ValueError, match="test_demo 2 is one of the training demonstrations"):
+        LasaProtocol(test_demo=2)
+    with pytest.raises(ValueError, match="train_demos must name distinct"):  # a validation fold that leaves none to train on
+        validation_fold(LasaProtocol(train_demos=(3,)), 3)
 
 
 def test_the_geometry_floor_presses_a_path_onto_the_boundary_and_keeps_the_rest():

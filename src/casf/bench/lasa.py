@@ -102,6 +102,12 @@ class LasaProtocol:
         for name in ("starts", "ensemble"):
             if getattr(self, name) < 1:
                 raise ValueError(f"LASA {name} must be >= 1, got {getattr(self, name)}")
+        train = tuple(self.train_demos)
+        if not train or len(set(train)) != len(train) or min(train) < 0:
+            raise ValueError(f"LASA train_demos must name distinct demonstrations (indices >= 0), at least one, got {train}")
+        if self.test_demo in train:
+            raise ValueError(f"LASA test_demo {self.test_demo} is one of the training demonstrations {self.train_demos}: "
+                             "it would be evaluated on what it was trained on")
         if not 1.0 <= self.restore_speed < math.inf:
             raise ValueError(f"LASA restore_speed must be a finite factor >= 1 (1: off), got {self.restore_speed}")
         if not 0.0 <= self.commanded_velocity <= 1.0:
