@@ -194,3 +194,16 @@ def test_resume_without_a_train_state_says_it_starts_over(tmp_path, capsys):
     note_resume(Namespace(resume=True, out=str(tmp_path)))
     note_resume(Namespace(resume=False, out=str(tmp_path / "nowhere")))
     assert capsys.readouterr().err == ""
+
+
+def test_lasa_sweep_on_a_validation_fold_prints_its_choice_and_writes_json(tmp_path, capsys):
+    """`casf bench lasa-sweep --folds 5`: every candidate's score, the choice and where it was made, a JSON with both."""
+    main(["bench", "lasa-sweep", "--shapes", "Line", "--methods", "cbf", "--quick", "--folds", "5", "--cache", str(tmp_path / "c"),
+          "--json", str(tmp_path / "s.json"), "--no-progress"])
+    out = capsys.readouterr().out
+    assert "the rollouts from the held-out starts of validation folds 5" in out
+    report = json.loads((tmp_path / "s.json").read_text())
+    assert report["folds"] == [5] and report["shapes"] == ["Line"] and report["command"].startswith("casf bench lasa-sweep")
+    assert [r["params"]["gamma"] for r in report["rows"]] == [1.0, 2.0, 5.0, 10.0, 20.0]
+    best = min([r for r in report["rows"] if r["feasible"]] or report["rows"], key=lambda r: r["masked_frechet"])
+    assert report["chosen"] == {"cbf": best["params"]} and f"cbf: {best['params']}" in out
