@@ -355,6 +355,9 @@ def test_tracking_references_move_the_training_demonstrations_to_the_start():
             for m in ("none", "casf-barrier")]
     table = format_table(rows)
     assert "(best demo, oracle)" in table and "(demos' mean)" in table and "(geometry floor)" in table
+    uneven = LasaShape("toy", [*demos[:2], demos[2][::2], held_out], 0.1, np.zeros(2), np.ones(2))
+    with pytest.raises(ValueError, match=r"toy: tracking references need training demonstrations of one length, got \[51, 101\]"):
+        tracking_references(uneven, LasaProtocol(train_demos=(0, 1, 2), test_demo=3), start[None])
 
 
 def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatch, tmp_path):

@@ -377,7 +377,10 @@ def tracking_references(shape: LasaShape, protocol: LasaProtocol, starts: Tensor
     - ``tracking_reference_best``: the moved demonstration nearest the held-out one, chosen *with* it — an oracle.
     """
     truth = arc_length_resample(shape.demos[protocol.test_demo].numpy())
-    demos = torch.stack([shape.demos[i] for i in protocol.train_demos])  # (N, T, 2): LASA's demonstrations share T
+    lengths = {len(shape.demos[i]) for i in protocol.train_demos}
+    if len(lengths) != 1:  # LASA's demonstrations share their length; the fade and the index-aligned mean need it
+        raise ValueError(f"{shape.name}: tracking references need training demonstrations of one length, got {sorted(lengths)}")
+    demos = torch.stack([shape.demos[i] for i in protocol.train_demos])  # (N, T, 2)
     x0 = starts.to(demos.dtype)[:, None, None, :]  # (S, 1, 1, 2)
     moved = (demos + linear_fade(demos.shape[1], demos.dtype) * (x0 - demos[:, :1])).numpy()  # (S, N, T, 2)
     frechet = lambda path: discrete_frechet(arc_length_resample(path), truth)  # noqa: E731
