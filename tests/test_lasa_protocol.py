@@ -365,6 +365,7 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
     demonstration's start and perturbations, the obstacle on its path; without folds, the test fold's policy from the
     training demonstrations' starts. The chosen setting is the feasible one of the lowest score; a fold outside the
     training demonstrations is refused before anything trains."""
+    import casf.bench.lasa as lasa
     import casf.bench.lasa_sweep as lasa_sweep
     from casf.bench.lasa import clearance_function, lasa_config
     from casf.eval.metrics import arc_length_resample
@@ -385,13 +386,13 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
         built.append(params)
         return make_handler(method, obstacles, **params)
 
-    def rollout(policy, handler, s, *args, real=lasa_sweep.rollout):
+    def rollout(policy, handler, s, *args, real=lasa.rollout):
         starts.append(s.clone())
         return real(policy, handler, s, *args)
 
     monkeypatch.setattr(lasa_sweep, "shape_policy", policy)
     monkeypatch.setattr(lasa_sweep, "make_handler", handler)
-    monkeypatch.setattr(lasa_sweep, "rollout", rollout)
+    monkeypatch.setattr(lasa, "rollout", rollout)
 
     protocol, shape = LasaProtocol(starts=3, budget_factor=0.05), load_lasa("Line")
     config = lasa_config(protocol)

@@ -27,6 +27,7 @@ import json
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -335,6 +336,15 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     return torch.stack(path)
 
 
+def protocol_rollouts(policy: FlowController, handler: ConstraintHandler | None, starts: Tensor, goal: Tensor, dt: float,
+                      length: int, protocol: LasaProtocol) -> np.ndarray:
+    """Positions (steps + 1, S, 2) of the protocol's closed-loop :func:`rollout` from ``starts`` (S, 2) towards ``goal``
+    (2,): ``budget_factor`` × ``length`` (a demonstration's) steps of ``dt``, the protocol's observation and blend."""
+    steps = int(round(protocol.budget_factor * length))
+    return rollout(policy, handler, starts, dt, steps, goal, protocol.goal_tolerance, protocol.observation,
+                   protocol.commanded_velocity).numpy()
+
+
 @contextlib.contextmanager
 def single_thread():
     """One torch thread while the batch is a handful of rollouts: faster than two, and no oversubscription."""
@@ -468,9 +478,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         raise ValueError(f"{name}: start {i} ({starts[i, 0]:.3f}, {starts[i, 1]:.3f}) lies inside its obstacles "
                          f"(clearance {inside[i]:.3g}); move or shrink them")
     policy = shape_policy(shape, protocol, config, cache, progress)
-    steps = int(round(protocol.budget_factor * len(truth)))
-    run = lambda handler: rollout(policy, handler, starts, shape.dt, steps, goal, protocol.goal_tolerance,  # noqa: E731
-                                  protocol.observation, protocol.commanded_velocity).numpy()
+    run = partial(protocol_rollouts, policy, starts=starts, goal=goal, dt=shape.dt, length=len(truth), protocol=protocol)
     paths = {"none": run(None)}
     evaluate = lambda p: _evaluate(p, paths["none"], truth, clearance, goal.numpy(), shape.dt, protocol)  # noqa: E731
     pressed = pressed_onto_boundary(paths["none"], obstacles)  # (T, S, 2)

@@ -31,7 +31,7 @@ from casf.bench.lasa import (
     default_obstacles,
     method_params,
     perturbed_starts,
-    rollout,
+    protocol_rollouts,
     shape_policy,
 )
 from casf.data.lasa import LasaShape, load_lasa
@@ -87,12 +87,6 @@ def _scenes(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: 
                     perturbed_starts(shape, held_out, config.seed), shape.demos[fold][-1].float(), len(shape.demos[fold]))
 
 
-def _rollouts(policy: FlowController, handler, starts: Tensor, dt: float, steps: int, goal: Tensor, protocol: LasaProtocol) -> np.ndarray:
-    """Positions (steps + 1, S, 2) of the protocol's closed-loop rollouts from ``starts``."""
-    return rollout(policy, handler, starts, dt, steps, goal, protocol.goal_tolerance, protocol.observation,
-                   protocol.commanded_velocity).numpy()
-
-
 def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol, config: SFPConfig, cache: Path,
           progress: bool = True, log: Callable[[str], None] = print, folds: Sequence[int] = ()) -> tuple[list[dict], dict[str, dict]]:
     """Rows {"method", "params", "masked_frechet", "mpd", "feasible"} per candidate, and the chosen params per method.
@@ -108,8 +102,7 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
         shape = load_lasa(name, protocol.downsample)
         for policy, obstacles, starts, goal, length in _scenes(shape, protocol, config, cache, folds, progress):
             clearance = clearance_function(obstacles)
-            steps = round(protocol.budget_factor * length)
-            run = partial(_rollouts, policy, starts=starts, dt=shape.dt, steps=steps, goal=goal, protocol=protocol)
+            run = partial(protocol_rollouts, policy, starts=starts, goal=goal, dt=shape.dt, length=length, protocol=protocol)
             unshaped = run(None)
             for method in methods:
                 for index, params in enumerate(grid[method]):
