@@ -251,3 +251,22 @@ def test_convexity_flags_say_which_fields_the_tangent_bound_covers():
     assert not Union([Sphere([0.0, 0.0], 1.0)], smoothness=0.1).convex
     stack = FieldStack([Sphere([[0.0, 0.0], [1.0, 0.0]], 0.2), Union([Sphere([0.0, 0.0], 1.0), Negation(Sphere([0.0, 0.0], 3.0))])])
     assert stack.convex.tolist() == [True, True, True, False] and not stack.all_convex
+
+
+def test_an_intersection_of_several_shapes_is_not_convex_and_its_steps_are_checked():
+    """d = max(min(d_A, d_B), d_big) is min(d_A, d_B) near A and B: not convex, though every member's components are.
+
+    Taken for convex, the barrier's tangent bound let one Euler step end inside B (d 0.161 → −0.081)."""
+    from casf import CASF
+
+    a, b, big = Sphere([0.0, 0.0], 0.3), Sphere([0.0, 0.62], 0.3), Sphere([0.0, 0.3], 10.0)
+    box, far = InsideBox([-1.0, -1.0], [1.0, 1.0]), HalfSpace([0.0, 1.0], 10.0)
+    two_shapes = Sphere([[0.0, 0.0], [0.0, 0.62]], 0.3)
+    for members in ([Union([a, b]), big], [two_shapes, big], [box, far]):
+        assert not Intersection(members).convex
+    assert Intersection([a, big]).convex and Intersection([Negation(HalfSpace([[1.0, 0.0], [0.0, 1.0]], [0.0, 0.0])), a]).convex
+    for field, x, v in ((Intersection([Union([a, b]), big]), [[0.35, 0.30]], [[-1.0, 0.5]]),
+                        (Intersection([box, far]), [[0.9, -0.95]], [[1.0, 0.0]])):
+        x = torch.tensor(x, dtype=F64)
+        x1, h = CASF(field, schedule="barrier").euler_step(x, torch.tensor(v, dtype=F64), 1.0)
+        assert field(x1).item() >= 0.1 * field(x).item() - 1e-12 and 0.0 < h.item() < 1.0

@@ -63,11 +63,12 @@ class DistanceField(nn.Module):
     ``unit_gradient`` says whether ‖∇d‖ = 1 holds exactly (exact SDFs); handlers
     normalise the gradients of fields where it does not.
 
-    ``convex`` says whether d is a convex function of x (the exact signed distance of a
-    convex set, or an affine function), so that d(x + h u) >= d(x) + h ∇d(x)·u for every
-    step h u — with ∇d any subgradient, including the fallbacks on medial axes. The
+    ``convex`` says whether each component's distance is a convex function of x (the exact
+    signed distance of a convex set, or an affine function), so that d(x + h u) >= d(x) + h ∇d(x)·u
+    for every step h u — with ∇d any subgradient, including the fallbacks on medial axes. The
     barrier's Euler step bound relies on it; steps against non-convex fields are checked
-    at their end instead (:meth:`casf.CASF.euler_step`).
+    at their end instead (:meth:`casf.CASF.euler_step`). With K > 1 components (several shapes,
+    a box's faces) d itself, their minimum, is not convex: :meth:`distance_is_convex` says which.
     """
 
     unit_gradient: bool = False
@@ -87,6 +88,10 @@ class DistanceField(nn.Module):
     def component_convexity(self) -> list[bool]:
         """Per component (K entries): is its distance a convex function of x?"""
         return [self.convex] * self.num_components
+
+    def distance_is_convex(self) -> bool:
+        """Is d itself (not only each component) a convex function of x? One convex component."""
+        return self.num_components == 1 and self.component_convexity() == [True]
 
     def forward(self, x: Tensor) -> Tensor:
         """Signed distance d(x), shape x.shape[:-1]."""

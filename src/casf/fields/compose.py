@@ -142,7 +142,8 @@ class Union(DistanceField):
         self.members = nn.ModuleList(items)
         self.stack = FieldStack(items) if smoothness == 0.0 else None
         self.unit_gradient = smoothness == 0.0 and all(f.unit_gradient for f in items)
-        self.convex = smoothness == 0.0 and all(f.convex for f in items)  # min of convex functions is not convex
+        # per component (the handlers see each member's components apart); d, their min, is not convex
+        self.convex = smoothness == 0.0 and all(f.convex for f in items)
 
     @property
     def num_components(self) -> int:
@@ -179,7 +180,7 @@ class Intersection(DistanceField):
         super().__init__(items[0].dim)
         self.members = nn.ModuleList(items)
         self.unit_gradient = all(f.unit_gradient for f in items)
-        self.convex = all(f.convex for f in items)  # the max of convex functions is convex
+        self.convex = all(f.distance_is_convex() for f in items)  # the max of convex functions is convex
 
     def _distance_and_gradient(self, x: Tensor) -> tuple[Tensor, Tensor]:
         d, g = _member_values(self.members, x)
