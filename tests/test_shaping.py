@@ -320,9 +320,23 @@ def test_bad_input_errors():
         CASF([Sphere([0.0, 0.0], 0.5), Box([1.0, 1.0], [0.1, 0.1])], kappa=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs the velocity"):
         CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))
+    with pytest.raises(ValueError, match=r"v has a non-finite entry nan at index \(0, 1\)"):
+        CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(1, 2), torch.tensor([[1.0, math.nan]]))
     for bad in (0.5, math.nan, math.inf):
         with pytest.raises(ValueError, match="restore_speed"):
             CASF(Sphere([0.0, 0.0], 0.5), schedule="barrier", restore_speed=bad)
+
+
+def test_an_empty_batch_gives_empty_results():
+    from casf.baselines import CBFQP, HardProjection
+
+    sphere = Sphere([0.0, 0.0], 0.3)
+    x = v = torch.zeros(0, 2)
+    d, n, rho, c = CASF(sphere).gains(x, v)
+    assert d.shape == rho.shape == (0, 1) and n.shape == (0, 1, 2) and c.shape == (0,)
+    assert CASF(sphere).metric(x).shape == (0, 2, 2)
+    for handler in (CASF(sphere), CBFQP(sphere), HardProjection(sphere)):
+        assert handler(x, v).shape == (0, 2)
 
 
 @pytest.mark.parametrize("directional", [False, True])

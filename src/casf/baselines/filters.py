@@ -46,7 +46,7 @@ class _HalfSpaceFilter(ConstraintHandler):
         rows = self.constraints.rows_t(x.reshape(-1, x.shape[-1]).T.contiguous())
         d = rows.d if rows.rate is None else rows.d / rows.rate.clamp_min(torch.finfo(x.dtype).tiny)  # rate·n·u vs d
         batch = x.shape[:-1]
-        d, n = d.T.reshape(*batch, -1), rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2])
+        d, n = d.T.reshape(*batch, d.shape[0]), rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2])
         bounds, active = self._bounds(d)
         u = solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path, self.slack_weight)
         self.last_slack = constraint_slack(u, n, bounds, active)

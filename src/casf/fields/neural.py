@@ -35,6 +35,8 @@ class NeuralSDF(DistanceField):
     Softplus(β) activations keep φ smooth (smaller β: smoother gradients); the plain MLP is initialised to the
     sphere SDF ‖x̂‖ − 0.5 (geometric initialisation, Atzmon & Lipman 2020).
     Gradients come from autograd (no graph kept at inference); handlers normalise them.
+    The network computes in the dtype of its parameters (float32 as built and loaded; ``.double()``
+    for float64 arithmetic) and returns φ in the dtype of x.
 
     Args:
         dim: D. hidden, depth: MLP width and number of hidden layers.

@@ -176,14 +176,15 @@ class CASF(ConstraintHandler):
         check_points(x, self.dim, "x")
         if v is not None:
             check_same_shape(x, v)
+            check_finite(v, "v")
         elif self.directional:
             raise ValueError("directional CASF needs the velocity v: call metric(x, v) or gains(x, v)")
         rows, _, _, rho, c = self._metric_t(_batch_last(x), None if v is None else _batch_last(v))
         batch = x.shape[:-1]
         return (
-            rows.d.T.reshape(*batch, -1),
+            rows.d.T.reshape(*batch, rows.d.shape[0]),
             rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2]),
-            rho.T.reshape(*batch, -1),
+            rho.T.reshape(*batch, rho.shape[0]),
             c.reshape(batch),
         )
 
