@@ -136,6 +136,34 @@ def test_the_computed_torque_controller_tracks_a_ramp(panda):
         sim.command(np.full(7, np.nan))
 
 
+def test_a_contact_between_two_control_steps_counts_as_a_collision(panda):
+    """A fast base turn skims a sphere placed 2 mm inside the hand's kinematic sweep: the physics' contact at a
+    sub-step is recorded, though MuJoCo's distance at every period's end reads clear."""
+    import mujoco
+
+    qa = panda.home.numpy().copy()
+    qb = qa.copy()
+    qb[0] += 0.2
+    free = MujocoScene(panda, [])
+    free.data.qpos[free.qpos] = 0.5 * (qa + qb)
+    mujoco.mj_kinematics(free.model, free.data)
+    ee = free.data.xpos[panda.ee_index].copy()
+    radial = np.array([ee[0], ee[1], 0.0]) / np.linalg.norm(ee[:2])
+    centre = (ee + 0.06 * radial).tolist()
+    probe = MujocoScene(panda, [{"type": "sphere", "center": centre, "radius": 1e-3}])
+    sweep = probe.clearance(qa + np.linspace(0, 1, 101)[:, None] * (qb - qa), distmax=5.0) + 1e-3
+    sim = ArmSim(panda, [{"type": "sphere", "center": centre, "radius": float(sweep.min() + 0.002)}])
+    sim.reset(qa)
+    ends, periods = [], []
+    for _ in range(4):
+        sim.command(qb)
+        sim.step()
+        ends.append(sim.clearance())
+        periods.append(sim.period_clearance())
+    assert min(ends) > 0 and min(periods) < 0 and all(p <= e for p, e in zip(periods, ends))
+    assert sum(p < e for p, e in zip(periods, ends)) == 1  # only the period with the contact reads lower
+
+
 def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(panda):
     seeds, placed = episode_seeds(panda, "pillar", "body", 4)  # the first seeds that admit a placement
     assert len(set(seeds)) == 4 and min(seeds) >= 100_000

@@ -85,3 +85,29 @@ def test_paired_bootstrap_interval_of_a_success_difference():
         paired_difference([1, 0], [1])
     with pytest.raises(ValueError, match="finite"):
         paired_difference([1.0, float("nan")], [0.0, 0.0])
+
+
+def test_the_planar_truth_is_exact_and_independent_of_the_fields():
+    """shapely's geometry against each spec type's closed form, and against the fields' exact distance."""
+    import torch
+
+    from casf.eval.geometry import exact_clearance
+    from casf.fields.spec import field_from_spec
+
+    specs = [{"type": "sphere", "center": [0.1, -0.2], "radius": 0.3},
+             {"type": "sphere", "center": [[0.5, 0.5], [-0.6, 0.1]], "radius": [0.1, 0.2]},
+             {"type": "capsule", "a": [-0.5, -0.5], "b": [0.2, -0.7], "radius": 0.05},
+             {"type": "box", "center": [0.6, -0.4], "half_extents": [0.1, 0.2], "rotation": [[0.8, -0.6], [0.6, 0.8]]},
+             {"type": "halfspace", "normal": [0.0, -2.0], "offset": -2.0},
+             {"type": "inside_box", "lower": [-1.2, -1.2], "upper": [1.2, 1.3]}]
+    x = np.random.default_rng(0).uniform(-1.5, 1.5, (5000, 2))
+    for spec in specs:
+        field = field_from_spec(spec)
+        assert np.abs(exact_clearance([spec])(x) - field(torch.as_tensor(x)).numpy()).max() < 1e-12, spec["type"]
+    clearance = exact_clearance(specs)
+    assert clearance(x.reshape(50, 100, 2)).shape == (50, 100)
+    assert abs(clearance(np.array([[0.4, -0.2]]))[0]) < 1e-15  # on the circle (fields cast to float32 read −1.2e−8)
+    assert clearance(np.array([[0.6, -0.4]]))[0] == pytest.approx(-0.1)  # the rotated box's centre: its half width
+    assert exact_clearance(specs[-1:])(np.array([[2.2, 2.3]]))[0] == pytest.approx(-np.sqrt(2.0))  # outside a corner
+    with pytest.raises(ValueError, match=r"scene\[0\]: no exact planar geometry for 'cylinder'"):
+        exact_clearance([{"type": "cylinder", "center": [0, 0, 0], "axis": [0, 0, 1], "radius": 1, "half_height": 1}], "scene")

@@ -4,7 +4,8 @@ The observation at control step t is [q_t (Q), the task's features (F)] (measure
 then :meth:`TaskProgress.features`); the controller returns the joint target for the next
 period. The same loop replays the scripted expert (demonstrations) and runs the policies
 (benchmark), so both are judged alike: task success from :class:`TaskProgress`, collisions
-and clearance from MuJoCo.
+and clearance from MuJoCo — per control period its distance at the period's end, or the deepest
+robot–obstacle contact the physics met at any of its sub-steps where that is lower.
 """
 
 from __future__ import annotations
@@ -62,7 +63,7 @@ def run_episode(robot, instance: TaskInstance, obstacles: list[dict], controller
         targets.append(target)
         qs.append(sim.q())
         ees.append(sim.ee())
-        clear.append(sim.clearance())
+        clear.append(sim.period_clearance())
         progress.update(ees[-1])
         if progress.object is not None:
             sim.set_object(progress.object)

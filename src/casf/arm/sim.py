@@ -59,6 +59,8 @@ class ArmSim:
         self.ee_body = robot.ee_index
         self.object_mocap = int(self.model.body("casf_object").mocapid[0]) if carried_object else None
         self._target = self._previous = None
+        self._obstacle_geoms, self._robot_geoms = np.array(self.scene.obstacles), np.array(self.scene.robot_geoms)
+        self.period_contact_depth = float("inf")  # the deepest robot–obstacle contact of the last step()'s sub-steps
 
     def reset(self, q0: np.ndarray) -> None:
         import mujoco
@@ -92,6 +94,7 @@ class ArmSim:
         if self._target is None:
             raise ValueError("call reset(q0) before step()")
         mass = np.zeros((self.model.nv, self.model.nv))
+        self.period_contact_depth = float("inf")
         rate = (self._target - self._previous) / self.dt
         kp, kd = OMEGA**2, 2 * OMEGA
         for i in range(self.substeps):
@@ -102,7 +105,23 @@ class ArmSim:
             torque = m @ acc + self.data.qfrc_bias[self.dofadr]
             self.data.ctrl[self.actuators] = np.clip(torque, -self.torque_limit, self.torque_limit)
             mujoco.mj_step(self.model, self.data)
+            self.period_contact_depth = min(self.period_contact_depth, self._contact_distance())
         self._previous = self._target
+
+    def _contact_distance(self) -> float:
+        """The most negative distance among the physics' contacts between a robot geom and an obstacle (+inf if none)."""
+        if not self.data.ncon:
+            return float("inf")
+        contacts = self.data.contact
+        g1, g2 = contacts.geom1, contacts.geom2
+        between = ((np.isin(g1, self._obstacle_geoms) & np.isin(g2, self._robot_geoms))
+                   | (np.isin(g2, self._obstacle_geoms) & np.isin(g1, self._robot_geoms)))
+        return float(contacts.dist[between].min()) if between.any() else float("inf")
+
+    def period_clearance(self) -> float:
+        """The smallest clearance of the last control period: MuJoCo's distance now, or lower, the deepest
+        contact the physics met between the robot and an obstacle at any of its sub-steps (m)."""
+        return min(self.clearance(), self.period_contact_depth)
 
     def clearance(self) -> float:
         """MuJoCo's smallest signed distance between the robot and the obstacles now (m; 1.0 when none is near)."""

@@ -37,6 +37,7 @@ from torch import Tensor
 from casf.bench.report import npz_path
 from casf.data import make_windows
 from casf.data.lasa import SHAPES, LasaShape, detour_copies, linear_fade, load_lasa, start_offset_copies
+from casf.eval.geometry import exact_clearance
 from casf.eval.metrics import arc_length_resample, discrete_frechet, integrated_violation, masked_frechet, max_penetration_depth
 from casf.fields import FieldStack
 from casf.fields.spec import field_from_spec
@@ -356,6 +357,12 @@ def single_thread():
         torch.set_num_threads(threads)
 
 
+def obstacle_fields(specs: Sequence[dict], where: str = "obstacles") -> list:
+    """Fresh fields of the specs, one list per handler: a handler cast to float32 casts its fields in place, so
+    no two handlers (nor the truth) share them."""
+    return [field_from_spec(s, f"{where}[{i}]") for i, s in enumerate(specs)]
+
+
 def clearance_function(obstacles: Sequence) -> Callable[[np.ndarray], np.ndarray]:
     """points (N, 2) -> the distance to the nearest obstacle (N,), in NumPy for the metrics."""
     stack = FieldStack(obstacles)
@@ -468,8 +475,8 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
     """Train (or load) the shape's policy and evaluate every method from the test starts."""
     shape = load_lasa(name, protocol.downsample)
     specs = specs if specs is not None else default_obstacles(shape, protocol)
-    obstacles = [field_from_spec(s, f"{name}[{i}]") for i, s in enumerate(specs)]
-    clearance = clearance_function(obstacles)
+    obstacles = obstacle_fields(specs, name)
+    clearance = exact_clearance(specs, name)  # the truth: shapely geometry, not the fields that shape
     truth = shape.demos[protocol.test_demo].numpy()
     starts, goal = perturbed_starts(shape, protocol, config.seed), shape.demos[protocol.test_demo][-1].float()
     inside = clearance(starts.numpy())
@@ -493,7 +500,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
             tuned = {}
 
             def score(p, method=method):
-                handler = make_handler(method, obstacles, **method_params(method, p, protocol)).float()
+                handler = make_handler(method, obstacle_fields(specs, name), **method_params(method, p, protocol)).float()
                 tuned[json.dumps(p, sort_keys=True)] = path = run(handler)
                 return evaluate(path)
 
@@ -503,7 +510,7 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         else:
             chosen[method] = method_params(method, chosen[method], protocol)
             if method != "none":
-                paths[method] = run(make_handler(method, obstacles, **chosen[method]).float())
+                paths[method] = run(make_handler(method, obstacle_fields(specs, name), **chosen[method]).float())
             metrics = evaluate(paths[method])
         tuning = "per-shape (tuned on the test set)" if protocol.tuning == "per-shape" and method in TUNING_GRIDS else "train"
         rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor, **references,

@@ -27,16 +27,16 @@ from torch import Tensor
 from casf.bench.lasa import (
     METHOD_PARAMS,
     LasaProtocol,
-    clearance_function,
     default_obstacles,
     method_params,
+    obstacle_fields,
     perturbed_starts,
     protocol_rollouts,
     shape_policy,
 )
 from casf.data.lasa import LasaShape, load_lasa
+from casf.eval.geometry import exact_clearance
 from casf.eval.metrics import masked_frechet, max_penetration_depth
-from casf.fields.spec import field_from_spec
 from casf.methods import make_handler
 from casf.policy import FlowController, SFPConfig
 
@@ -61,11 +61,11 @@ def validation_fold(protocol: LasaProtocol, fold: int) -> LasaProtocol:
 
 
 class Scene(NamedTuple):
-    """One batch of rollouts the sweep scores: a policy, the obstacles, starts (S, 2), the goal (2,), and the length
-    of the demonstration the rollout budget is measured in."""
+    """One batch of rollouts the sweep scores: a policy, the obstacles' specs, starts (S, 2), the goal (2,), and the
+    length of the demonstration the rollout budget is measured in."""
 
     policy: FlowController
-    obstacles: list
+    obstacles: list[dict]
     starts: Tensor
     goal: Tensor
     length: int
@@ -76,14 +76,14 @@ def _scenes(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: 
     """The scenes of one shape: the training starts with the test fold's policy, or one per validation fold."""
     if not folds:
         yield Scene(shape_policy(shape, protocol, config, cache, progress),
-                    [field_from_spec(s) for s in default_obstacles(shape, protocol)],
+                    default_obstacles(shape, protocol),
                     torch.stack([shape.demos[i][0] for i in protocol.train_demos]).float(),
                     shape.demos[protocol.train_demos[0]][-1].float(), len(shape.demos[0]))
         return
     for fold in folds:
         held_out = validation_fold(protocol, fold)
         yield Scene(shape_policy(shape, held_out, config, cache, progress),
-                    [field_from_spec(s) for s in default_obstacles(shape, held_out)],
+                    default_obstacles(shape, held_out),
                     perturbed_starts(shape, held_out, config.seed), shape.demos[fold][-1].float(), len(shape.demos[fold]))
 
 
@@ -101,13 +101,13 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
     for name in shapes:
         shape = load_lasa(name, protocol.downsample)
         for policy, obstacles, starts, goal, length in _scenes(shape, protocol, config, cache, folds, progress):
-            clearance = clearance_function(obstacles)
+            clearance = exact_clearance(obstacles, name)
             run = partial(protocol_rollouts, policy, starts=starts, goal=goal, dt=shape.dt, length=length, protocol=protocol)
             unshaped = run(None)
             for method in methods:
                 for index, params in enumerate(grid[method]):
                     full = method_params(method, {**METHOD_PARAMS[method], **params}, protocol)  # as the benchmark runs it
-                    paths = run(make_handler(method, obstacles, **full).float())
+                    paths = run(make_handler(method, obstacle_fields(obstacles, name), **full).float())
                     mfd = np.nanmean([masked_frechet(paths[:, s], unshaped[:, s], clearance, protocol.clear_margin)
                                       for s in range(len(starts))])
                     mpd = max(max_penetration_depth(clearance(paths[:, s])) for s in range(len(starts)))
