@@ -136,3 +136,21 @@ def test_cbf_inside_two_opposing_obstacles_relaxes_instead_of_raising():
     cbf.reset_stats()
     assert cbf.last_slack is None and cbf.relaxed_samples == 0
     assert torch.equal(HardProjection(spheres)(x[:1], v[:1]), torch.zeros(1, 2, dtype=F64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_one_constraint_takes_the_closed_form_in_either_precision(dtype, monkeypatch):
+    """K = 1 never needs the solver, and a correction's float32 rounding (~1e−7 of its terms) is not a relaxation."""
+    import casf.baselines.halfspace_qp as qp
+
+    def no_solver(*args):
+        raise AssertionError("one constraint went to the per-sample solver")
+
+    monkeypatch.setattr(qp, "_solve_each", no_solver)
+    g = torch.Generator().manual_seed(0)
+    x = (torch.rand(1000, 2, generator=g, dtype=dtype) - 0.5) * 3
+    x = x[x.norm(dim=-1) > 0.31][:500]
+    v = -3 * x + 0.3 * torch.randn(x.shape, generator=g, dtype=dtype)
+    for handler in (CBFQP([Sphere([0.0, 0.0], 0.3)], gamma=5.0), HardProjection([Sphere([0.0, 0.0], 0.3)], margin=0.5)):
+        u = handler(x, v)
+        assert u.dtype == dtype and handler.relaxed_samples == 0

@@ -49,7 +49,7 @@ class _HalfSpaceFilter(ConstraintHandler):
         d, n = d.T.reshape(*batch, d.shape[0]), rows.n.permute(2, 0, 1).reshape(*batch, *rows.n.shape[:2])
         bounds, active = self._bounds(d)
         u = solve_halfspace_qp(v, n, bounds, active, self.solver, self.fast_path, self.slack_weight)
-        self.last_slack = constraint_slack(u, n, bounds, active)
+        self.last_slack = constraint_slack(u, n, bounds, active, v)
         self.relaxed_samples += int((self.last_slack > 0).any(-1).sum())
         return u
 

@@ -26,8 +26,15 @@ import qpsolvers
 import torch
 from torch import Tensor
 
-FEASIBILITY_TOL = 1e-9
+FEASIBILITY_TOL = 1e-9  # plus the rounding of n·u − b in the tensors' dtype (float32's is ~1e−7 of its terms)
 SLACK_WEIGHT = 1e4  # ρ of the relaxation: violating a row by δ costs as much as a velocity change of 100 δ
+
+
+def feasibility_tolerance(normals: Tensor, v: Tensor, bounds: Tensor) -> Tensor:
+    """Per row (..., K): FEASIBILITY_TOL + 16 eps (|n|·|v| + |b|), a miss of n·u >= b that is the rounding of a
+    correction u of v, not infeasibility (float64: ~1e−15 of the terms, below the constant; float32: ~2e−6)."""
+    scale = (normals.abs() @ v.abs().unsqueeze(-1)).squeeze(-1) + bounds.abs()
+    return FEASIBILITY_TOL + 16.0 * torch.finfo(v.dtype).eps * scale
 
 
 def check_solver(solver: str) -> str:
@@ -53,7 +60,7 @@ def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tenso
         step = torch.where(violated, -slack, torch.zeros_like(slack))  # at most one non-zero where count <= 1
         single = v + (step.unsqueeze(-1) * normals).sum(-2)
         single_slack = (normals @ single.unsqueeze(-1)).squeeze(-1) - bounds
-        ok = (count <= 1) & ~(active & (single_slack < -FEASIBILITY_TOL)).any(-1)
+        ok = (count <= 1) & ~(active & (single_slack < -feasibility_tolerance(normals, v, bounds))).any(-1)
         u = torch.where(ok.unsqueeze(-1), single, u)
         todo = ~ok
     else:
@@ -63,10 +70,11 @@ def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tenso
     return u
 
 
-def constraint_slack(u: Tensor, normals: Tensor, bounds: Tensor, active: Tensor) -> Tensor:
-    """δ_k = (b_k − n_k·u)⁺ on active rows, 0 elsewhere (..., K): by how much u misses each constraint."""
+def constraint_slack(u: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, v: Tensor) -> Tensor:
+    """δ_k = (b_k − n_k·u)⁺ on active rows, 0 elsewhere (..., K): by how much the correction u of v misses each
+    constraint, beyond rounding (:func:`feasibility_tolerance`)."""
     miss = (bounds - (normals @ u.unsqueeze(-1)).squeeze(-1)).clamp_min(0.0)
-    return torch.where(active & (miss > FEASIBILITY_TOL), miss, torch.zeros_like(miss))
+    return torch.where(active & (miss > feasibility_tolerance(normals, v, bounds)), miss, torch.zeros_like(miss))
 
 
 def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, slack_weight: float) -> Tensor:
