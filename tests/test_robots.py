@@ -105,6 +105,15 @@ def test_pair_distances_are_reused_until_the_configuration_or_an_obstacle_change
     assert calls == [2, 2, 2, 2]
     fresh = RobotConstraints(panda, Sphere(sphere.center.clone(), 0.05)).checked_t(q.T.contiguous())
     assert not torch.allclose(moved, first) and torch.equal(moved, fresh)
+    with torch.inference_mode():  # an obstacle made here has no version counter: nothing is kept, a move is seen
+        made = Sphere(sphere.center.clone(), 0.05)
+        seen = RobotConstraints(panda, made)
+        before = seen.checked_t(q.T.contiguous())
+        made.center += 0.1
+        assert not torch.allclose(seen.checked_t(q.T.contiguous()), before)
+    leaves = [q.clone().requires_grad_() for _ in range(2)]  # equal leaves: each gets its own graph
+    grads = [torch.autograd.grad(constraints.checked_t(leaf.T).sum(), leaf)[0] for leaf in leaves]
+    assert torch.equal(grads[0], grads[1]) and grads[0].abs().sum() > 0
 
 
 def test_body_spheres_cover_every_moving_link_tightly(robot):

@@ -142,17 +142,21 @@ class RobotConstraints(nn.Module):
     def _pairs(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """q (B, Q) -> the body points (B, P, 3), every pair's inflated distance (B, P·K) and workspace normal
         (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
-        obstacles' tensors are unchanged (their version counters); not under torch.compile, which traces the arithmetic."""
-        compiling = torch.compiler.is_compiling()
-        if not compiling:
-            state = tuple((id(t), t._version) for t in (*self.workspace.parameters(), *self.workspace.buffers()) if not t.is_inference())
+        obstacles' tensors are unchanged (their version counters). Not kept under torch.compile, which traces the
+        arithmetic, nor where an obstacle tensor has no version counter (made under torch.inference_mode: a move in
+        place would not be seen) or takes part in autograd (each backward needs its own graph)."""
+        tensors = (*self.workspace.parameters(), *self.workspace.buffers())
+        memo = not (torch.compiler.is_compiling() or any(t.is_inference() for t in tensors)
+                    or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)))
+        if memo:
+            state = tuple((id(t), t._version) for t in tensors)
             kept = self._last_pairs.get(q, state)
             if kept is not None:
                 return kept
         rot, origin, _, _ = self.robot.frames(q)
         x = point_positions(rot, origin, self.local.to(q), self.link)
         pairs = (x, *self._pair_distances(x))
-        return pairs if compiling else self._last_pairs.put(q, pairs, state)
+        return self._last_pairs.put(q, pairs, state) if memo else pairs
 
     def _pair_distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Points (B, P, 3) -> every pair's inflated distance (B, P·K) and workspace normal (B, P·K, 3)."""

@@ -17,7 +17,8 @@ class LastAnswer:
 
     The key is copied, so a caller that later changes its tensor in place does not change the memo.
     An answer made under ``torch.inference_mode`` is not handed out of it (autograd cannot save
-    inference tensors). Callers must not write into an answer.
+    inference tensors), and none is kept for a key that requires grad (its graph belongs to that
+    key: an equal new leaf must get its own). Callers must not write into an answer.
     """
 
     def __init__(self):
@@ -28,12 +29,16 @@ class LastAnswer:
     def get(self, key: Tensor, state: Any = None) -> Any:
         """The kept answer for ``key`` and ``state``, or None."""
         last = self._key
+        if key.requires_grad:
+            return None
         if (last is not None and last.dtype == key.dtype and last.shape == key.shape and state == self._state
                 and torch.equal(last, key) and (torch.is_inference_mode_enabled() or not last.is_inference())):
             return self._answer
         return None
 
     def put(self, key: Tensor, answer: Any, state: Any = None) -> Any:
-        """Keep ``answer`` for ``key`` and ``state``, and return it."""
+        """Keep ``answer`` for ``key`` and ``state`` (not for a key that requires grad), and return it."""
+        if key.requires_grad:
+            return answer
         self._key, self._state, self._answer = key.detach().clone(), state, answer
         return answer
