@@ -164,6 +164,25 @@ def test_a_contact_between_two_control_steps_counts_as_a_collision(panda):
     assert sum(p < e for p, e in zip(periods, ends)) == 1  # only the period with the contact reads lower
 
 
+def test_bad_arm_inputs_name_what_is_wrong(panda):
+    from casf.arm.handlers import arm_handler
+
+    scene = MujocoScene(panda, [{"type": "sphere", "center": [0.3, 0.0, 0.6], "radius": 0.1}])
+    with pytest.raises(ValueError, match=r"q has a non-finite entry nan at index \(0, 2\)"):
+        scene.clearance(np.where(np.arange(7) == 2, np.nan, panda.home.numpy()))  # NaN had read as far away
+    with pytest.raises(ValueError, match=r"q must have shape \(N, 7\)"):
+        scene.clearance(np.zeros((2, 3, 7)))
+    for q0 in (np.zeros(6), np.full(7, np.nan)):
+        with pytest.raises(ValueError, match="q0 must be 7 finite joint values"):
+            ArmSim(panda, []).reset(q0)
+    with pytest.raises(ValueError, match="home has a non-finite entry"):
+        Robot.load("panda", home=[float("nan")] * 7)
+    with pytest.raises(ValueError, match="unknown task 'nope'"):
+        arm_handler("casf-barrier", [], panda, "nope", 0.01)
+    empty = torch.zeros(0, 7, dtype=torch.float64)
+    assert panda.body_points(empty).shape == (0, panda.point_local.shape[0], 3) and panda.ee_point(empty).shape == (0, 3)
+
+
 def test_body_obstacles_meet_the_arm_but_stay_out_of_the_end_effectors_range(panda):
     seeds, placed = episode_seeds(panda, "pillar", "body", 4)  # the first seeds that admit a placement
     assert len(set(seeds)) == 4 and min(seeds) >= 100_000

@@ -57,7 +57,7 @@ def hand_path_deviation(robot: Robot, plans: Tensor, centres: Tensor, radii: Ten
     b, q_dof = plans.shape[0], robot.dof
     target = robot.ee_point(plans)  # (B, T, 3)
     lower, upper = robot.joint_limits.lower.to(plans), robot.joint_limits.upper.to(plans)
-    eye = torch.eye(q_dof, dtype=plans.dtype)
+    eye = torch.eye(q_dof, dtype=plans.dtype, device=plans.device)
     q = plans[:, 0].clone()
     deviation = plans.new_zeros(b)
     clearance = torch.full_like(deviation, float("inf"))

@@ -66,6 +66,8 @@ ESCAPE = 6.0
 def method_params(robot: str, task: str, method: str, track: float | None = None) -> dict:
     """The parameters ``method`` runs with on ``robot``'s ``task`` (beyond make_handler's defaults), as chosen above;
     ``track`` overrides the hand tracking's τ."""
+    if task not in ANTICIPATE:
+        raise ValueError(f"unknown task {task!r}; known: {sorted(ANTICIPATE)}")
     if method not in BARRIER_METHODS:
         return {}
     chosen = TRACK.get(robot, {}).get(task, 0.0) if track is None else float(track)

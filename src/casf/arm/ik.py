@@ -34,8 +34,8 @@ def ik_track(robot: Robot, targets: Tensor, q0: Tensor, iterations: int = 4, pos
     home = (robot.home if posture is None else posture).to(targets)
     lower = robot.joint_limits.lower.to(targets) + LIMIT_INSET
     upper = robot.joint_limits.upper.to(targets) - LIMIT_INSET
-    eye3 = torch.eye(3, dtype=targets.dtype)
-    eye_q = torch.eye(robot.dof, dtype=targets.dtype)
+    eye3 = torch.eye(3, dtype=targets.dtype, device=targets.device)
+    eye_q = torch.eye(robot.dof, dtype=targets.dtype, device=targets.device)
     out, residual = [], []
     for t in range(targets.shape[1]):
         for _ in range(iterations):

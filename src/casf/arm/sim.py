@@ -65,6 +65,9 @@ class ArmSim:
     def reset(self, q0: np.ndarray) -> None:
         import mujoco
 
+        q0 = np.asarray(q0, dtype=np.float64)
+        if q0.shape != (self.dof,) or not np.isfinite(q0).all():
+            raise ValueError(f"q0 must be {self.dof} finite joint values, got {q0.tolist()}")
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qpos] = q0
         mujoco.mj_forward(self.model, self.data)

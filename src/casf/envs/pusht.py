@@ -82,7 +82,7 @@ def load_scenario(source: Scenario | Mapping[str, Any] | str | Path) -> Scenario
         return source
     if isinstance(source, (str, Path)):
         path = Path(source)
-        if not path.exists():
+        if not path.is_file():
             raise FileNotFoundError(f"scenario file not found: {path}")
         try:
             source = json.loads(path.read_text())

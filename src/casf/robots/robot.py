@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from casf.checks import check_points
+from casf.checks import check_finite, check_points
 from casf.fields import JointLimits
 from casf.robots.body_points import cover_with_spheres
 from casf.robots.kinematics import TreeKinematics, mujoco_frames, points_and_jacobians
@@ -59,6 +59,7 @@ class Robot(nn.Module):
         self.register_buffer("home", torch.as_tensor(np.asarray(home if home is not None else 0.5 * (lower + upper)), dtype=torch.float64))
         if self.home.shape != (self.dof,):
             raise ValueError(f"home must have {self.dof} entries (one per joint), got shape {tuple(self.home.shape)}")
+        check_finite(self.home, "home")
         moved = [b for b in range(1, len(tree.names)) if tree.ancestors[b].any()]
         points = _cached_spheres(self._mj_model, self.model_path, tuple(moved), points_per_link, seed)
         self.points_per_link = points_per_link
@@ -173,8 +174,8 @@ class Robot(nn.Module):
 
     @staticmethod
     def _small_cpu(q: Tensor) -> bool:
-        """Whether q (B, Q) takes MuJoCo's C kinematics: at most ``SMALL_BATCH`` configurations, CPU, no autograd."""
-        return q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad
+        """Whether q (B, Q) takes MuJoCo's C kinematics: 1 to ``SMALL_BATCH`` configurations, CPU, no autograd."""
+        return 0 < q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad
 
     def _hinge(self, like: Tensor) -> Tensor | None:
         return None if self.all_hinge else self.hinge.to(like)

@@ -133,9 +133,13 @@ class MujocoScene:
         """
         import mujoco
 
-        q = np.atleast_2d(np.asarray(q, dtype=np.float64))
-        if q.shape[-1] != self.dof:
-            raise ValueError(f"q must have {self.dof} entries per configuration, got shape {q.shape}")
+        q = np.asarray(q, dtype=np.float64)
+        if q.ndim > 2 or q.shape[-1] != self.dof:
+            raise ValueError(f"q must have shape (N, {self.dof}) or ({self.dof},), got {q.shape}")
+        q = np.atleast_2d(q)
+        if not np.isfinite(q).all():
+            n, j = np.argwhere(~np.isfinite(q))[0]
+            raise ValueError(f"q has a non-finite entry {q[n, j]} at index ({n}, {j}): no distance to judge")
         out = np.full(len(q), distmax)
         fromto = np.zeros(6)
         for n, row in enumerate(q):
