@@ -73,6 +73,10 @@ def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
     sidecar.write_text(json.dumps({**meta, "dt": -1}))
     with pytest.raises(ValueError, match="dt must be > 0, got -1"):
         load_demos(tmp_path / "d.safetensors")
+    for bad in ({**meta, "seeds": 5}, {**meta, "dt": "abc"}):
+        sidecar.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="the demonstrations' JSON has a bad dt, seeds"):
+            load_demos(tmp_path / "d.safetensors")
 
 
 def test_perturbed_demonstrations_leave_the_plan_and_are_labelled_with_it(panda, tmp_path):

@@ -1,6 +1,7 @@
 """Streaming flow policy: flows against closed forms, training, streaming inference, checkpoints, DDP."""
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -103,7 +104,7 @@ def test_displaced_observations_teach_the_policy_to_return_to_its_demonstration(
         end = policy.predict(obs, obs[:, -1])[:, -1]
         gaps[displaced] = abs(float(end[0, 1]))
     assert gaps[(0, 1)] < 0.1 * 0.05 and gaps[()] > 0.3 * 0.05, gaps  # measured 0.0007 vs 0.023
-    with pytest.raises(ValueError, match="displaced_obs must name 2 observation features"):
+    with pytest.raises(ValueError, match="displaced_obs must name 2 distinct observation features"):
         tiny_config(displaced_obs=(0,))
 
 
@@ -300,6 +301,19 @@ def test_corrupt_checkpoints_give_clear_errors(tmp_path):
     path.with_suffix(".json").write_text(json.dumps({**meta, "config": {**meta["config"], "hidden": 32}}))
     with pytest.raises(ValueError, match="has shape"):
         load_policy(path)
+    norms = meta["normalizers"]
+    for normalizers, message in (({**norms, "obs_normalizer": {"lo": norms["obs_normalizer"]["lo"]}}, r"obs_normalizer\.hi must be a list"),
+                                 (None, r"obs_normalizer\.lo must be a list"),
+                                 ({**norms, "action_normalizer": {"lo": ["a", "b"], "hi": [1, 1]}},
+                                  r"action_normalizer\.lo must be a list"),
+                                 ({**norms, "obs_normalizer": {"lo": norms["obs_normalizer"]["hi"], "hi": norms["obs_normalizer"]["lo"]}},
+                                  r"normaliser obs_normalizer has lo\[0\] = .* > hi\[0\]")):  # swapped: would scale by −1e8
+        path.with_suffix(".json").write_text(json.dumps({**meta, "normalizers": normalizers}))
+        with pytest.raises(ValueError, match=message):
+            load_policy(path)
+    path.with_suffix(".json").write_text(json.dumps({**meta, "config": {**meta["config"], "time_embed": 3}}))
+    with pytest.raises(ValueError, match="time_embed must be even"):
+        load_policy(path)
     path.with_suffix(".json").write_text(json.dumps(meta))
     path.write_bytes(path.read_bytes()[:100])
     with pytest.raises(ValueError, match="not a readable safetensors file"):
@@ -325,11 +339,19 @@ def test_resume_continues_exactly_where_it_stopped(tmp_path):
 
 
 @pytest.mark.parametrize("bad, message", [
-    (dict(pred_horizon=1), "pred_horizon must be >= 2"),
+    (dict(pred_horizon=1), "pred_horizon must be an integer >= 2"),
     (dict(action_horizon=8, pred_horizon=8), "action_horizon must be in"),
-    (dict(sigma0=0.0), "sigma0 must be > 0"),
+    (dict(sigma0=0.0), "sigma0 must be a finite number > 0"),
     (dict(integrator="dopri5"), "integrator must be one of"),
-    (dict(hidden=0), "hidden must be a positive integer"),
+    (dict(hidden=0), "hidden must be an integer >= 1"),
+    (dict(lr=math.inf), "lr must be a finite number > 0, got inf"),
+    (dict(gain=None), "gain must be a finite number >= 0, got None"),
+    (dict(obs_dim=True), "obs_dim must be an integer >= 1, got True"),
+    (dict(action_horizon=1.5), "action_horizon must be an integer >= 1"),
+    (dict(time_embed=3), "time_embed must be even"),
+    (dict(displaced_obs=(0, 0)), "2 distinct observation features"),
+    (dict(displaced_obs=(0.7, 1.9)), "displaced_obs must be a list of observation indices"),
+    (dict(integrator=["euler"]), "integrator must be one of"),
 ])
 def test_config_validation(bad, message):
     with pytest.raises(ValueError, match=message):
@@ -427,6 +449,12 @@ def test_resume_refuses_another_runs_state(tmp_path):
     with pytest.raises(ValueError, match="written with another config \\(lr: 0.003, not 0.001\\)"):
         train(tiny_config(steps=8, lr=1e-3), {"robot": "ur5e", "task": "saw"}, True)
     assert train(tiny_config(steps=8), {"robot": "ur5e", "task": "saw"}, True).steps == 8  # extended
+    state = tmp_path / "train_state.json"
+    meta = json.loads(state.read_text())
+    for bad in ({k: v for k, v in meta.items() if k != "step"}, {**meta, "losses": 5}, {**meta, "step": -100}):
+        state.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="bad training state"):
+            train(tiny_config(steps=8), {"robot": "ur5e", "task": "saw"}, True)
 
 
 def test_an_ensemble_streams_the_euler_integration_of_its_members_mean_velocity():

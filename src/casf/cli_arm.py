@@ -100,6 +100,7 @@ def cmd_bench_arm(args) -> None:
     if unknown:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
     budget = _budget(args.budget_ms)
+    require_number(args.margin, "--margin")
     policy = load_arm_policy(args.policy, args.robot, task)
     policy.substep_budget = budget
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
@@ -133,6 +134,9 @@ def cmd_run(args) -> None:
     robot, task = _robot(args.robot), _task(args.task)
     if bool(args.host) == bool(args.sim):
         raise ValueError("give exactly one of --host IP (a real arm) and --sim (MuJoCo behind the same interface)")
+    if args.host and robot.name != "ur5e":
+        raise ValueError(f"--host drives a Universal Robots arm over RTDE: --robot ur5e, got {robot.name!r} (use --sim for it)")
+    require_number(args.margin, "--margin")
     budget = _budget(args.budget_ms)
     try:
         scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}

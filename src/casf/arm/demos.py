@@ -215,11 +215,19 @@ def load_demos(path: str | Path) -> ArmDemos:
     missing = [k for k in ("robot", "task", "dt", "seeds", "attempts") if k not in meta]
     if missing:
         raise ValueError(f"{path}: the demonstrations' JSON lacks {', '.join(missing)}")
-    if not float(meta["dt"]) > 0:
+    absent = [k for k in ("episode_ends", "observations", "targets") if k not in tensors]
+    if absent:
+        raise ValueError(f"{path}: the demonstrations lack the tensors {', '.join(absent)}")
+    try:
+        dt, seeds, attempts = float(meta["dt"]), [int(s) for s in meta["seeds"]], int(meta["attempts"])
+        perturbed, posture = int(meta.get("perturbed", 0)), float(meta.get("posture_noise", POSTURE_NOISE))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: the demonstrations' JSON has a bad dt, seeds, attempts, perturbed or posture_noise "
+                         f"({type(err).__name__}: {err})") from err
+    if not dt > 0:
         raise ValueError(f"{path}: the demonstrations' dt must be > 0, got {meta['dt']}")
     ends = tensors["episode_ends"].numpy()
     starts = np.concatenate([[0], ends[:-1]])
     obs, tgt = tensors["observations"].numpy(), tensors["targets"].numpy()
-    return ArmDemos(meta["robot"], meta["task"], float(meta["dt"]), [obs[a:b] for a, b in zip(starts, ends)],
-                    [tgt[a:b] for a, b in zip(starts, ends)], list(meta["seeds"]), int(meta["attempts"]),
-                    int(meta.get("perturbed", 0)), float(meta.get("posture_noise", POSTURE_NOISE)))
+    return ArmDemos(meta["robot"], meta["task"], dt, [obs[a:b] for a, b in zip(starts, ends)],
+                    [tgt[a:b] for a, b in zip(starts, ends)], seeds, attempts, perturbed, posture)

@@ -95,6 +95,8 @@ def sweep(shapes: Sequence[str], methods: Sequence[str], protocol: LasaProtocol,
     the barrier's float32 margin); its score is the mean over shapes (and ``folds``) of the mean masked F.D. over
     the starts."""
     grid = candidates()
+    if len(set(folds)) != len(folds):
+        raise ValueError(f"validation folds must differ, got {list(folds)}")
     for fold in folds:
         validation_fold(protocol, fold)  # every fold checked before anything trains
     scores: dict[tuple[str, int], list[tuple[float, float]]] = {}

@@ -70,6 +70,9 @@ def samples_from_field(field: DistanceField, lo, hi, n: int = 30_000, seed: int 
         inside = torch.ones_like(inside)
     surface = (uniform - d.unsqueeze(-1) * grad)[inside]
     surface = surface[((surface >= lo) & (surface <= hi)).all(-1)]
+    if len(surface) < 2:
+        raise ValueError(f"{len(surface)} surface points from {4 * n} uniform samples in [lo, hi]: the object must lie "
+                         f"inside the box, and n ({n}) be large enough to find its surface")
     box_lo, box_hi = surface.min(0).values, surface.max(0).values
     points, _ = _mixture(n, surface, box_lo, box_hi, g)
     points = torch.cat([points, surface[: n // 4]])
@@ -155,8 +158,10 @@ class SDFFitConfig:
         for name in ("hidden", "depth", "steps", "batch_size", "eval_every", "patience"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SDFFitConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if not (self.lr > 0 and self.lambda_mse >= 0 and self.lambda_eik >= 0):  # (NaN fails too)
-            raise ValueError("SDFFitConfig needs lr > 0 and non-negative loss weights")
+        finite = all(math.isfinite(getattr(self, name)) for name in ("lr", "lambda_mse", "lambda_eik"))
+        if not (finite and self.lr > 0 and self.lambda_mse >= 0 and self.lambda_eik >= 0):  # (NaN fails too)
+            raise ValueError(f"SDFFitConfig needs a finite lr > 0 and finite non-negative loss weights, got lr {self.lr}, "
+                             f"lambda_mse {self.lambda_mse}, lambda_eik {self.lambda_eik}")
 
 
 def sdf_metrics(field: DistanceField, samples: SDFSamples, band: float = 0.1) -> dict:

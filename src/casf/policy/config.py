@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, fields
 
 from casf.integrators import STEPPERS
@@ -69,42 +70,56 @@ class SFPConfig:
     integrator: str = "euler"
 
     def __post_init__(self):
-        positive = ("obs_dim", "action_dim", "obs_horizon", "hidden", "depth", "time_embed", "steps", "batch_size", "steps_per_action")
-        for name in positive:
-            if not isinstance(getattr(self, name), int) or getattr(self, name) < 1:
-                raise ValueError(f"SFPConfig.{name} must be a positive integer, got {getattr(self, name)!r}")
-        if self.pred_horizon < 2:
-            raise ValueError(f"SFPConfig.pred_horizon must be >= 2 (a chunk spans flow time [0, 1]), got {self.pred_horizon}")
-        if not 1 <= self.action_horizon <= self.pred_horizon - 1:
+        def integer(name: str, least: int) -> None:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < least:
+                raise ValueError(f"SFPConfig.{name} must be an integer >= {least}, got {value!r}")
+
+        def number(name: str, positive: bool) -> None:
+            value = getattr(self, name)
+            real = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            if not real or not (value > 0 if positive else value >= 0):
+                raise ValueError(f"SFPConfig.{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value!r}")
+
+        for name in ("obs_dim", "action_dim", "obs_horizon", "hidden", "depth", "time_embed", "steps", "batch_size",
+                     "steps_per_action", "image_size", "image_crop"):
+            integer(name, 1)
+        for name in ("warmup_steps", "aux_dim", "image_positions", "seed"):
+            integer(name, 0)
+        integer("pred_horizon", 2)  # a chunk spans flow time [0, 1]
+        integer("action_horizon", 1)
+        if self.action_horizon > self.pred_horizon - 1:
             raise ValueError(
                 f"SFPConfig.action_horizon must be in [1, pred_horizon - 1 = {self.pred_horizon - 1}], got {self.action_horizon}"
             )
-        for name in ("gain", "weight_decay", "warmup_steps"):
-            if not getattr(self, name) >= 0:  # (NaN too)
-                raise ValueError(f"SFPConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.time_embed % 2:
+            raise ValueError(f"SFPConfig.time_embed must be even (sines and cosines), got {self.time_embed}")
+        for name in ("gain", "weight_decay", "aux_weight"):
+            number(name, positive=False)
         for name in ("sigma0", "lr", "time_scale", "ema_power"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"SFPConfig.{name} must be > 0, got {getattr(self, name)}")
-        if not 0.0 <= self.ema_max_decay < 1.0:
+            number(name, positive=True)
+        number("ema_max_decay", positive=False)
+        if not self.ema_max_decay < 1.0:
             raise ValueError(f"SFPConfig.ema_max_decay must be in [0, 1), got {self.ema_max_decay}")
-        self.displaced_obs = tuple(int(i) for i in self.displaced_obs)
-        in_range = all(0 <= i < self.obs_dim for i in self.displaced_obs)
+        raw = self.displaced_obs if isinstance(self.displaced_obs, (tuple, list)) else None
+        if raw is None or not all(isinstance(i, int) and not isinstance(i, bool) for i in raw):
+            raise ValueError(f"SFPConfig.displaced_obs must be a list of observation indices, got {self.displaced_obs!r}")
+        self.displaced_obs = tuple(raw)
+        in_range = all(0 <= i < self.obs_dim for i in self.displaced_obs) and len(set(self.displaced_obs)) == len(self.displaced_obs)
         if self.displaced_obs and (len(self.displaced_obs) != self.action_dim or not in_range):
-            raise ValueError(f"SFPConfig.displaced_obs must name {self.action_dim} observation features in [0, {self.obs_dim}) "
+            raise ValueError(f"SFPConfig.displaced_obs must name {self.action_dim} distinct observation features in [0, {self.obs_dim}) "
                              f"(one per action dimension), got {self.displaced_obs}")
         if self.encoder not in ENCODERS:
             raise ValueError(f"SFPConfig.encoder must be one of {ENCODERS}, got {self.encoder!r}")
         if self.encoder == "image" and self.obs_dim != self.image_positions + 3 * self.image_size**2:
             raise ValueError(f"SFPConfig.obs_dim must be image_positions + 3 * image_size**2 = "
                              f"{self.image_positions + 3 * self.image_size**2} for the image encoder, got {self.obs_dim}")
-        if not isinstance(self.aux_dim, int) or self.aux_dim < 0:
-            raise ValueError(f"SFPConfig.aux_dim must be a non-negative integer, got {self.aux_dim!r}")
+        if self.encoder == "image" and self.image_crop > self.image_size:
+            raise ValueError(f"SFPConfig.image_crop must be <= image_size = {self.image_size}, got {self.image_crop}")
         if self.aux_dim and self.encoder != "image":
             raise ValueError(f"SFPConfig.aux_dim needs the image encoder (auxiliary targets regress image features), "
                              f"got encoder {self.encoder!r}")
-        if not self.aux_weight >= 0:
-            raise ValueError(f"SFPConfig.aux_weight must be >= 0, got {self.aux_weight}")
-        if self.integrator not in STEPPERS:
+        if not isinstance(self.integrator, str) or self.integrator not in STEPPERS:
             raise ValueError(f"SFPConfig.integrator must be one of {sorted(STEPPERS)}, got {self.integrator!r}")
 
     def to_dict(self) -> dict:

@@ -30,13 +30,25 @@ def load_policy(path: str | Path, map_location: str | torch.device = "cpu") -> S
         normalizers = meta["normalizers"]
     except (KeyError, TypeError, ValueError) as err:
         raise ValueError(f"{path}: bad policy metadata: {err}") from err
-    policy = StreamingFlowPolicy(config)
+    try:
+        policy = StreamingFlowPolicy(config)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: the config does not build a policy: {err}") from err
     for name in NORMALIZERS:
         norm = getattr(policy, name)
+        bounds = {}
         for bound in ("lo", "hi"):
-            values = torch.as_tensor(normalizers[name][bound], dtype=norm.lo.dtype)
-            if values.shape != norm.lo.shape or not torch.isfinite(values).all():
-                raise ValueError(f"{path}: normaliser {name}.{bound} must be {norm.lo.shape[0]} finite numbers")
+            where = f"{path}: normaliser {name}.{bound}"
+            try:
+                bounds[bound] = torch.as_tensor(normalizers[name][bound], dtype=norm.lo.dtype)
+            except (KeyError, TypeError, ValueError, RuntimeError) as err:
+                raise ValueError(f"{where} must be a list of {norm.lo.shape[0]} numbers ({type(err).__name__}: {err})") from err
+            if bounds[bound].shape != norm.lo.shape or not torch.isfinite(bounds[bound]).all():
+                raise ValueError(f"{where} must be {norm.lo.shape[0]} finite numbers")
+        if (bounds["lo"] > bounds["hi"]).any():
+            i = int((bounds["lo"] > bounds["hi"]).nonzero()[0, 0])
+            raise ValueError(f"{path}: normaliser {name} has lo[{i}] = {bounds['lo'][i].item()} > hi[{i}] = {bounds['hi'][i].item()}")
+        for bound, values in bounds.items():
             getattr(norm, bound).copy_(values)
             tensors[f"{name}.{bound}"] = getattr(norm, bound)
     load_state_into(policy, tensors, path)

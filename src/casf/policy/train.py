@@ -128,8 +128,13 @@ def train_policy(
         _check_same_run(meta, notes, cfg, state_path)
         load_state_into(policy, {k[6:]: v for k, v in tensors.items() if k.startswith("model.")}, state_path)
         load_state_into(ema, {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}, state_path)
-        _restore_optimizer(opt, tensors, meta["param_groups"])
-        start, losses = int(meta["step"]), list(meta["losses"])
+        try:
+            _restore_optimizer(opt, tensors, meta["param_groups"])
+            start, losses = int(meta["step"]), [float(x) for x in meta["losses"]]
+        except (KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{state_path}: bad training state ({type(err).__name__}: {err}); remove it to train afresh") from err
+        if not 0 <= start <= cfg.steps or len(losses) != start:
+            raise ValueError(f"{state_path}: bad training state: step {start} of {cfg.steps} with {len(losses)} losses recorded")
     model = nn.parallel.DistributedDataParallel(policy) if world > 1 else policy
     per_rank = max(1, cfg.batch_size // world)
     batches_per_epoch = max(1, (n // world) // per_rank)
