@@ -10,9 +10,11 @@ from pathlib import Path
 
 import torch
 
-from casf.cli_arm import add_arm_commands, note_resume
+from casf.checks import require_number
+from casf.cli_arm import add_arm_commands, cmd_train_arm, note_resume
 
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
+MIN_SDF_SAMPLES = 100  # fit-sdf / bench sdf --samples: fewer leave too few surface points to fit or check
 
 
 def _ints(text: str, option: str, least: int = 1) -> list[int]:
@@ -79,15 +81,24 @@ def cmd_bench_speed(args) -> None:
     if device.type == "cuda" and not torch.cuda.is_available():
         raise ValueError("--device cuda requested but torch.cuda.is_available() is False")
     progress = (lambda line: print(line, file=sys.stderr, flush=True)) if args.verbose else None
+    dims, constraints, batches = _ints(args.dims, "--dims"), _ints(args.constraints, "--constraints"), _ints(args.batches, "--batches")
+    robots = [name for name in args.robots.split(",") if name.strip()] if args.robots else []
+    if robots:  # every option checked before the first measurement
+        from casf.robots.model import model_path
+
+        arm_batches = _ints(args.arm_batches, "--arm-batches")
+        for name in robots:
+            model_path(name)
+    elif args.arm_only:
+        raise ValueError("--arm-only measures the arm step only: name the robots with --robots")
     rows = [] if args.arm_only else run_speed(
-        dims=_ints(args.dims, "--dims"), constraints=_ints(args.constraints, "--constraints"),
-        batches=_ints(args.batches, "--batches"), device=args.device, dtype=DTYPES[args.dtype], compile=args.compile,
+        dims=dims, constraints=constraints, batches=batches, device=args.device, dtype=DTYPES[args.dtype], compile=args.compile,
         min_time=args.min_time, seed=args.seed, progress=progress,
     )
     if rows:
         print(format_table(rows))
-    if args.robots:
-        arm = run_arm_speed(robots=args.robots.split(","), obstacles=args.obstacles, batches=_ints(args.arm_batches, "--arm-batches"),
+    if robots:
+        arm = run_arm_speed(robots=robots, obstacles=args.obstacles, batches=arm_batches,
                             dtype=DTYPES[args.dtype], min_time=args.min_time, seed=args.seed, progress=progress)
         print(format_arm_table(arm))
         rows += arm
@@ -169,6 +180,7 @@ def cmd_bench_pusht(args) -> None:
     from casf.methods import parse_methods
 
     protocol = pusht_protocol(args.protocol, args.episodes, args.first_seed)  # a bad count fails before anything loads
+    require_number(args.margin, "--margin")
     if args.protocol == "sfp" and (args.scenario or args.methods):
         raise ValueError("--protocol sfp runs the bare policy without obstacles: drop --scenario and --methods")
     policy = load_pusht_policy(args.policy)
@@ -222,6 +234,9 @@ def _lasa_setup(args):
         overrides["sigma0"] = args.sigma0
     if args.action_horizon is not None:
         overrides["action_horizon"] = args.action_horizon
+    _positive(args, "steps_per_action")
+    if args.steps_per_action is not None:
+        overrides["steps_per_action"] = args.steps_per_action
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
               "detour_decay", "ensemble", "commanded_velocity", "restore_speed")
     values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}  # unset: LasaProtocol's default
@@ -314,6 +329,8 @@ def _sdf_config(args):
     from casf.fields.sdf_fit import SDFFitConfig
 
     _positive(args, "samples")
+    if args.samples < MIN_SDF_SAMPLES:
+        raise ValueError(f"--samples must be at least {MIN_SDF_SAMPLES} (points to fit and to check the fit on), got {args.samples}")
     return SDFFitConfig(hidden=args.hidden, depth=args.depth, fourier=args.fourier, steps=args.steps, unsigned=args.unsigned,
                         lambda_eik=args.lambda_eik, seed=args.seed)
 
@@ -380,6 +397,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sigma0", type=float, default=None, help="override the flow noise σ0 (normalised units)")
     parser.add_argument("--action-horizon", type=int, default=None,
                         help="override the actions executed per plan, T_a (default 8 of the 16 planned)")
+    parser.add_argument("--steps-per-action", type=int, default=None,
+                        help="Euler steps of the flow per streamed action at run time (default "
+                             "casf.bench.lasa.STEPS_PER_ACTION; the cached policies serve every value)")
     parser.add_argument("--observation", choices=("position-velocity", "position", "position-velocity-start"),
                         help="what the policy observes per step (default position-velocity; position-velocity-start adds "
                              "the episode's start, needs --start-copies, and tracks a new start better)")
@@ -595,10 +615,17 @@ def _check_common_options(args) -> None:
     seed = getattr(args, "seed", None)
     if seed is not None and not 0 <= seed < 2**63:
         raise ValueError(f"--seed must be a non-negative integer below 2**63, got {seed}")
-    for name, folder in (("json", False), ("trajectories", False), ("plots", True), ("cache", True)):
+    outputs = [("json", False), ("trajectories", False), ("plots", True), ("cache", True), ("plot", False),
+               ("out", args.func in (cmd_train_pusht, cmd_train_arm, cmd_demo))]  # --out: a folder for these, else a file
+    for name, folder in outputs:
         value = getattr(args, name, None)
-        if value and Path(value).exists() and Path(value).is_dir() != folder:
+        if not value or not isinstance(value, str):
+            continue
+        if Path(value).exists() and Path(value).is_dir() != folder:
             raise ValueError(f"--{name} {value!r} is {'a file' if folder else 'a directory'}; give {'a folder' if folder else 'a file'}")
+        above = next((p for p in Path(value).parents if p.exists() and not p.is_dir()), None)
+        if above is not None:
+            raise ValueError(f"--{name} {value!r} lies under {str(above)!r}, which is a file")
 
 
 if __name__ == "__main__":

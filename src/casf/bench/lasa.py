@@ -49,6 +49,9 @@ CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retr
 DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
 SINGLE_POLICY_STEPS = 2000  # the training steps of a single policy (ensemble = 1)
 ENSEMBLE_STEPS = 2100  # an ensemble's training steps, split between its members: 700 each for the default 3
+# Euler steps of the flow per streamed action at run time (SFPConfig's default is 2): chosen on the validation folds,
+# docs/experiments.md "LASA: the integration step"
+STEPS_PER_ACTION = 4
 # The policies run in float32, where a distance of order 1 rounds to ~1e-7: the barrier keeps this clearance so
 # that "never inside" holds in the metrics' float64 too (a rollout measured −3.4e−8 without it).
 FLOAT32_MARGIN = 1e-6
@@ -114,13 +117,13 @@ class LasaProtocol:
             raise ValueError(f"LASA restore_speed must be a finite factor >= 1 (1: off), got {self.restore_speed}")
         if not 0.0 <= self.commanded_velocity <= 1.0:
             raise ValueError(f"LASA commanded_velocity must be in [0, 1], got {self.commanded_velocity}")
-        if self.start_copies < 0 or not self.start_sigma > 0.0:
-            raise ValueError(f"need start_copies >= 0 and start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
+        if self.start_copies < 0 or not 0.0 < self.start_sigma < math.inf:
+            raise ValueError(f"need start_copies >= 0 and a finite start_sigma > 0, got {self.start_copies} and {self.start_sigma}")
         if self.observation == "position-velocity-start" and not self.start_copies:
             raise ValueError("observing the start (position-velocity-start) needs start_copies >= 1: from the training "
                              "demonstrations' few starts alone the policy does not generalise to a new one")
-        if self.detour_copies < 0 or not self.detour_sigma > 0.0 or not self.detour_decay > 0.0:
-            raise ValueError(f"need detour_copies >= 0, detour_sigma > 0 and detour_decay > 0, got {self.detour_copies}, "
+        if self.detour_copies < 0 or not 0.0 < self.detour_sigma < math.inf or not 0.0 < self.detour_decay < math.inf:
+            raise ValueError(f"need detour_copies >= 0, finite detour_sigma > 0 and detour_decay > 0, got {self.detour_copies}, "
                              f"{self.detour_sigma} and {self.detour_decay}")
 
 
@@ -164,6 +167,10 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     validation fold and not on a second one nor on the test fold (docs/experiments.md, "LASA: the
     actions executed per plan").
 
+    The flow is integrated in STEPS_PER_ACTION Euler steps per streamed action (``--steps-per-action``): finer
+    steps bring the shaped rollouts back to the unshaped path sooner after a detour (docs/experiments.md,
+    "LASA: the integration step").
+
     ``displaced``: train with the positions in the observations displaced by the flow's initial
     offset (:class:`casf.policy.SFPConfig`). It makes a toy policy return to its line within a
     chunk (test), but on LASA it made tracking and recovery worse (σ0 = 0.1: held-out Fréchet
@@ -172,7 +179,8 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     protocol = protocol or LasaProtocol()
     member_steps = SINGLE_POLICY_STEPS if protocol.ensemble == 1 else math.ceil(ENSEMBLE_STEPS / protocol.ensemble)
     base = dict(obs_dim=OBSERVATION_DIMS[protocol.observation], action_dim=2, obs_horizon=2, pred_horizon=16,
-                action_horizon=8, hidden=256, depth=3, steps=member_steps, batch_size=256, lr=1e-3, warmup_steps=100,
+                action_horizon=8, steps_per_action=STEPS_PER_ACTION, hidden=256, depth=3, steps=member_steps, batch_size=256,
+                lr=1e-3, warmup_steps=100,
                 displaced_obs=(0, 1) if displaced else (), sigma0=DISPLACED_SIGMA0 if displaced else 0.05)
     return SFPConfig(**{**base, **overrides})
 
@@ -205,15 +213,16 @@ def observe_path(positions: Tensor, dt: float, observation: str, start: Tensor |
 def policy_cache_path(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path) -> Path:
     """Where the policy for (shape, data protocol, config) is cached: a hash of everything that defines it.
 
-    T_a (``action_horizon``) is how the policy is run, not trained: every T_a shares the policy of the
-    default one (whose key is the one policies had before T_a could be chosen).
+    T_a (``action_horizon``) and the Euler steps per action (``steps_per_action``) are how the policy is run, not
+    trained: every setting of them shares the policy of SFPConfig's defaults (the key policies had before they
+    could be chosen).
     """
     data = {"shape": shape.name, "downsample": protocol.downsample, "train": protocol.train_demos, "observation": protocol.observation}
     if protocol.start_copies:  # (keys without it are the policies cached before it existed)
         data.update(start_copies=protocol.start_copies, start_sigma=protocol.start_sigma)
     if protocol.detour_copies:
         data.update(detour_copies=protocol.detour_copies, detour_sigma=protocol.detour_sigma, detour_decay=protocol.detour_decay)
-    trained = replace(config, action_horizon=SFPConfig.action_horizon).to_dict()
+    trained = replace(config, action_horizon=SFPConfig.action_horizon, steps_per_action=SFPConfig.steps_per_action).to_dict()
     key = json.dumps({**data, "config": trained, "version": CACHE_VERSION}, sort_keys=True)
     digest = hashlib.sha1(key.encode()).hexdigest()[:12]
     return cache / "lasa" / f"{shape.name}-{digest}" / "policy.safetensors"
@@ -242,11 +251,11 @@ def training_paths(shape: LasaShape, protocol: LasaProtocol, seed: int) -> tuple
 
 
 def trained_policy(shape: LasaShape, protocol: LasaProtocol, config: SFPConfig, cache: Path, progress: bool = True) -> StreamingFlowPolicy:
-    """The cached policy, or a newly trained one (then cached); it executes config's T_a per plan."""
+    """The cached policy, or a newly trained one (then cached); it runs config's T_a and Euler steps per action."""
     path = policy_cache_path(shape, protocol, config, cache)
     if path.is_file():
         policy = load_policy(path)
-        policy.config = replace(policy.config, action_horizon=config.action_horizon)
+        policy.config = replace(policy.config, action_horizon=config.action_horizon, steps_per_action=config.steps_per_action)
         return policy
     torch.manual_seed(config.seed)
     paths, starts = training_paths(shape, protocol, config.seed)
