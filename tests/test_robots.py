@@ -505,6 +505,9 @@ def test_full_pullback_also_slows_sliding_along_the_obstacle_and_normal_does_not
     assert ratios["approach", "normal"] < 0.9 and ratios["approach", "full"] < 0.9
     with pytest.raises(ValueError, match="not with directional"):
         PullbackCASF(panda, [Sphere(centre.tolist(), 0.05)], pullback="full", directional=True)
+    full = PullbackCASF(panda, [Sphere(centre.tolist(), 0.05)], schedule="paper", beta=0.3, pullback="full")
+    extra = full.constraints.rows_t(q.T.contiguous()).extra  # the identity's stiffness on the tangent rows, in q's float64
+    assert extra.dtype == F64 and (extra == 1.3).sum() == 2 * full.num_pair_rows
 
 
 TOY_ARM = """<mujoco model="toy">

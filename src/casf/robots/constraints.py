@@ -131,7 +131,8 @@ class RobotConstraints(nn.Module):
         if self.identity is None:
             return rows
         m, limits = self.num_pairs_rows, rows.d.shape[0] - 3 * self.num_pairs_rows
-        extra = torch.cat([torch.ones(m), torch.full((2 * m,), self.identity), torch.zeros(limits)]).to(q)
+        like = dict(dtype=q.dtype, device=q.device)  # made in q's precision: 1.3 in float32 is 1.2999999523
+        extra = torch.cat([torch.ones(m, **like), torch.full((2 * m,), self.identity, **like), torch.zeros(limits, **like)])
         tangent = torch.cat([torch.zeros(m), torch.ones(2 * m), torch.zeros(limits)]).to(device=q.device, dtype=torch.bool)
         return rows._replace(extra=extra[:, None].expand_as(rows.d), tangent=tangent)
 
