@@ -222,6 +222,8 @@ def test_a_wall_clock_deadline_starts_no_pass_that_would_end_after_it():
     Stalling.calls = 0
     handler_euler(lambda x, t: torch.ones_like(x), Stalling(), a, 0.0, 1.0, max_substeps=50, deadline=-1.0)
     assert Stalling.calls == 1  # a deadline already past: one pass, never none
+    with pytest.raises(ValueError, match=r"t must be a number or one flow time per sample, shape \(2,\), got \(3,\)"):
+        handler_euler(lambda x, t: torch.ones_like(x), Stalling(), a, torch.zeros(3, dtype=F64), 1.0)
 
 
 def test_the_policys_wall_clock_budget_bounds_its_passes():

@@ -80,7 +80,10 @@ def handler_euler(f: Callable[[Tensor, Tensor], Tensor], handler, a: Tensor, t: 
     ``time.perf_counter``, the default clock).
     """
     remaining = torch.full(a.shape[:-1], float(dt), dtype=a.dtype, device=a.device)
-    t = torch.as_tensor(t, dtype=a.dtype, device=a.device).expand(a.shape[:-1])
+    t = torch.as_tensor(t, dtype=a.dtype, device=a.device)
+    if t.ndim and tuple(t.shape) != tuple(a.shape[:-1]):
+        raise ValueError(f"t must be a number or one flow time per sample, shape {tuple(a.shape[:-1])}, got {tuple(t.shape)}")
+    t = t.expand(a.shape[:-1])
     done = 1e-9 * dt
     for _ in range(max_substeps):
         began = None if deadline is None else clock()

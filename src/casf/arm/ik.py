@@ -15,6 +15,7 @@ import torch
 from torch import Tensor
 
 from casf.robots import Robot
+from casf.robots.kinematics import damped_pseudo_inverse
 
 DAMPING = 0.05  # λ, metres
 POSTURE_GAIN = 0.1  # k
@@ -34,13 +35,12 @@ def ik_track(robot: Robot, targets: Tensor, q0: Tensor, iterations: int = 4, pos
     home = (robot.home if posture is None else posture).to(targets)
     lower = robot.joint_limits.lower.to(targets) + LIMIT_INSET
     upper = robot.joint_limits.upper.to(targets) - LIMIT_INSET
-    eye3 = torch.eye(3, dtype=targets.dtype, device=targets.device)
     eye_q = torch.eye(robot.dof, dtype=targets.dtype, device=targets.device)
     out, residual = [], []
     for t in range(targets.shape[1]):
         for _ in range(iterations):
             x, jac = robot.ee_point_and_jacobian(q)
-            pinv = jac.mT @ torch.linalg.inv(jac @ jac.mT + DAMPING**2 * eye3)  # (N, Q, 3)
+            pinv = damped_pseudo_inverse(jac, DAMPING)  # (N, Q, 3)
             step = (pinv @ (targets[:, t] - x)[..., None])[..., 0]
             null = ((eye_q - pinv @ jac) @ (POSTURE_GAIN * (home - q))[..., None])[..., 0]
             q = torch.minimum(torch.maximum(q + step + null, lower), upper)

@@ -106,3 +106,9 @@ def points_and_jacobians(rot: Tensor, origin: Tensor, axes: Tensor, anchors: Ten
     if hinge is not None:  # a_j for slides
         columns = [hinge * c + (1.0 - hinge) * a for c, a in zip(columns, (ax, ay, az))]
     return x, torch.stack(columns, -2) * moves[:, None, :]  # (B, P, 3, Q)
+
+
+def damped_pseudo_inverse(jac: Tensor, damping: float) -> Tensor:
+    """J⁺ = Jᵀ (J Jᵀ + λ² I)⁻¹ (..., Q, 3) for task Jacobians J (..., 3, Q): damped least squares, finite at singularities."""
+    eye = torch.eye(jac.shape[-2], dtype=jac.dtype, device=jac.device)
+    return jac.mT @ torch.linalg.inv(jac @ jac.mT + damping**2 * eye)

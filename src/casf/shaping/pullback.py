@@ -70,6 +70,7 @@ import torch
 
 from casf.fields import DistanceField
 from casf.robots.constraints import RobotConstraints
+from casf.robots.kinematics import damped_pseudo_inverse
 from casf.robots.robot import Robot
 from casf.shaping.casf import CASF, DEFAULTS
 
@@ -189,8 +190,7 @@ class PullbackCASF(CASF):
         and blocking ρ (P, B)."""
         push = (rho[:, None] * m).sum(0)  # (Q, B)
         size = push.norm(dim=0)
-        eye = torch.eye(3, dtype=vt.dtype, device=vt.device)
-        pinv = jac.mT @ torch.linalg.inv(jac @ jac.mT + ESCAPE_DAMPING**2 * eye)  # (B, Q, 3)
+        pinv = damped_pseudo_inverse(jac, ESCAPE_DAMPING)  # (B, Q, 3)
         p = (push / size.clamp_min(torch.finfo(vt.dtype).tiny)).T[..., None]  # (B, Q, 1)
         null = (p - pinv @ (jac @ p))[..., 0].T  # (Q, B)
         scale = self.escape * vt.norm(dim=0) * rho.amax(0) * (size > 0)
