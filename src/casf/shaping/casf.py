@@ -16,6 +16,7 @@ from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
 from casf.shaping.steps import approach_rounding, slide, step_bound
 
+PerConstraint = float | Sequence[float] | Tensor  # one value for every constraint, or one per constraint (K,)
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
 MAX_SHRINKS = 30  # failed end-of-step checks before the sample holds (halving: 2⁻³⁰ ≈ 1e-9)
@@ -116,9 +117,9 @@ class CASF(ConstraintHandler):
     def __init__(
         self,
         fields: DistanceField | Sequence[DistanceField],
-        kappa=20.0,
-        alpha=None,
-        beta=None,
+        kappa: PerConstraint = 20.0,
+        alpha: PerConstraint | None = None,
+        beta: PerConstraint | None = None,
         schedule: str = "paper",
         directional: bool = False,
         *,

@@ -72,7 +72,7 @@ from casf.fields import DistanceField
 from casf.robots.constraints import RobotConstraints
 from casf.robots.kinematics import damped_pseudo_inverse
 from casf.robots.robot import Robot
-from casf.shaping.casf import CASF, DEFAULTS
+from casf.shaping.casf import CASF, DEFAULTS, PerConstraint
 
 PULLBACKS = ("normal", "full")
 ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse (escape and tracking)
@@ -106,9 +106,10 @@ class PullbackCASF(CASF):
             give back (module docstring; 0: off).
     """
 
-    def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa=None, alpha=None,
-                 beta=None, schedule: str = "barrier", directional: bool = False, *, limit_kappa=None, limit_alpha=None,
-                 limit_beta=None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
+    def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa: PerConstraint | None = None,
+                 alpha: PerConstraint | None = None, beta: PerConstraint | None = None, schedule: str = "barrier",
+                 directional: bool = False, *, limit_kappa: PerConstraint | None = None,
+                 limit_alpha: PerConstraint | None = None, limit_beta: PerConstraint | None = None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
                  pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0,
                  gate_width: float = 0.1, tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
         if schedule not in DEFAULTS:
