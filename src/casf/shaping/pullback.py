@@ -109,7 +109,8 @@ class PullbackCASF(CASF):
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa: PerConstraint | None = None,
                  alpha: PerConstraint | None = None, beta: PerConstraint | None = None, schedule: str = "barrier",
                  directional: bool = False, *, limit_kappa: PerConstraint | None = None,
-                 limit_alpha: PerConstraint | None = None, limit_beta: PerConstraint | None = None, limits: bool = True, points: str = "body", inflate: bool = True, nearest: int = 48,
+                 limit_alpha: PerConstraint | None = None, limit_beta: PerConstraint | None = None, limits: bool = True,
+                 points: str = "body", inflate: bool = True, nearest: int = 48,
                  pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0,
                  gate_width: float = 0.1, tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
         if schedule not in DEFAULTS:
