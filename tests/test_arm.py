@@ -310,3 +310,9 @@ def test_casf_run_streams_to_the_simulated_arm_through_the_rtde_interface(tiny_p
         main(["run", "--robot", "panda", "--task", "hammer", "--policy", str(tiny_policy[0]), "--sim", "--scene", str(engulf)])
     err = capsys.readouterr().err
     assert stop.value.code == 2 and "the arm starts inside an obstacle of the scene" in err and err.count("\n") == 1, err
+    long = tiny_policy[0].parent / "long.json"  # the wrong number of task features: refused before any arm is connected
+    long.write_text(json.dumps({"features": [0.0] * 32}))
+    with pytest.raises(SystemExit) as stop:
+        main(["run", "--robot", "panda", "--task", "hammer", "--policy", str(tiny_policy[0]), "--sim", "--scene", str(long)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and "task features after the joints, the scene gives 32" in err, err

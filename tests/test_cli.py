@@ -50,6 +50,7 @@ from casf.cli import main
     (["fit-sdf", "scene:sphere", "--out", "f.safetensors", "--lambda-eik", "inf"], "finite non-negative loss weights"),
     (["bench", "barrier", "--json", f"{sys.executable}/r.json"], f"--json '{sys.executable}/r.json' lies under"),
     (["bench", "pusht", "--policy", "p", "--margin", "nan"], "--margin must be a finite number >= 0, got nan"),
+    (["fit-sdf", "scene:sphere", "--out", "f.safetensors", "--plot", "slices.badext"], "--plot 'slices.badext': give a picture file"),
     (["bench", "lasa", "--shapes", ",", "--quick"], "no LASA shape named in ','"),
     (["bench", "lasa", "--methods", ",", "--quick"], "no method named in ','"),
     (["bench", "lasa-sweep", "--methods", "none", "--quick"],

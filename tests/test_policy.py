@@ -294,6 +294,8 @@ def test_corrupt_checkpoints_give_clear_errors(tmp_path):
     meta = json.loads(path.with_suffix(".json").read_text())
     with pytest.raises(ValueError, match="does not exist"):
         load_policy(tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match=r"p\.json is a checkpoint's metadata: give its weights, .*p\.safetensors"):
+        load_policy(path.with_suffix(".json"))
     path.with_suffix(".json").write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         load_policy(path)

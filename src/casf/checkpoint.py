@@ -38,7 +38,11 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Tensor], meta: dict, ki
 def load_checkpoint(path: str | Path, kind: str) -> tuple[dict[str, Tensor], dict]:
     """(tensors, metadata) of a checkpoint written by :func:`save_checkpoint` with this ``kind``."""
     weights, sidecar = _paths(path)
+    if Path(path).suffix == ".json":
+        raise ValueError(f"{path} is a checkpoint's metadata: give its weights, {Path(path).with_suffix('.safetensors')}")
     for p in (weights, sidecar):
+        if p.is_dir():
+            raise ValueError(f"checkpoint file {p} is a directory")
         if not p.is_file():
             raise ValueError(f"checkpoint file {p} does not exist")
     try:

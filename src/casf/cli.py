@@ -626,6 +626,12 @@ def _check_common_options(args) -> None:
         above = next((p for p in Path(value).parents if p.exists() and not p.is_dir()), None)
         if above is not None:
             raise ValueError(f"--{name} {value!r} lies under {str(above)!r}, which is a file")
+    if getattr(args, "plot", None):  # a picture: matplotlib must know the format before the work that draws it
+        from matplotlib.figure import Figure
+
+        formats = Figure().canvas.get_supported_filetypes()
+        if Path(args.plot).suffix.lstrip(".").lower() not in formats:
+            raise ValueError(f"--plot {args.plot!r}: give a picture file ({', '.join('.' + f for f in sorted(formats))})")
 
 
 if __name__ == "__main__":

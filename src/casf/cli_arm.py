@@ -152,6 +152,10 @@ def cmd_run(args) -> None:
         raise ValueError(f"{args.scene}: \"features\" must be a list of numbers, got {features!r}")
     observe_features = (lambda: list(features)) if features is not None else progress.features
     policy = load_arm_policy(args.policy, args.robot, task).double()  # after the cheap checks of the scene
+    wanted = policy.config.obs_dim - robot.dof
+    if len(observe_features()) != wanted:  # before any arm is connected
+        raise ValueError(f"{args.scene or 'the task'}: the policy observes {wanted} task features after the joints, "
+                         f"the scene gives {len(observe_features())}")
     policy.substep_budget = budget
     handler = arm_handler(args.method, obstacles, robot, task, args.margin, _track(args.track))
     dt = 0.05  # the policies' control period
