@@ -168,8 +168,8 @@ def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, *
     actions executed per plan").
 
     The flow is integrated in STEPS_PER_ACTION Euler steps per streamed action (``--steps-per-action``): finer
-    steps bring the shaped rollouts back to the unshaped path sooner after a detour (docs/experiments.md,
-    "LASA: the integration step").
+    steps lowered the barrier's masked F.D. on both validation folds (docs/experiments.md, "LASA: the
+    integration step").
 
     ``displaced``: train with the positions in the observations displaced by the flow's initial
     offset (:class:`casf.policy.SFPConfig`). It makes a toy policy return to its line within a
