@@ -217,3 +217,12 @@ def test_lasa_sweep_on_a_validation_fold_prints_its_choice_and_writes_json(tmp_p
     assert [r["params"]["gamma"] for r in report["rows"]] == [1.0, 2.0, 5.0, 10.0, 20.0]
     best = min([r for r in report["rows"] if r["feasible"]] or report["rows"], key=lambda r: r["masked_frechet"])
     assert report["chosen"] == {"cbf": best["params"]} and f"cbf: {best['params']}" in out
+
+
+def test_fit_sdf_writes_the_field_and_a_report_with_its_command(tmp_path, capsys):
+    out, report = tmp_path / "sphere.safetensors", tmp_path / "m.json"
+    main(["fit-sdf", "scene:sphere", "--out", str(out), "--steps", "20", "--samples", "400", "--json", str(report), "--no-progress"])
+    data = json.loads(report.read_text())
+    assert out.is_file() and data["command"].startswith("casf fit-sdf scene:sphere") and data["seed"] == 0
+    assert data["task"] == "fit-sdf" and data["source"] == "scene:sphere" and "surface_max_error" in data["rows"][0]
+    assert "torch" in data["environment"]

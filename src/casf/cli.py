@@ -345,8 +345,9 @@ def cmd_fit_sdf(args) -> None:
     print(f"wrote {field.save(args.out, notes=metrics)}")
     print(json.dumps(metrics, indent=2))
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(metrics, indent=2))
+        from casf.bench.report import write_report
+
+        print(f"wrote {write_report(args.json, [metrics], command=args.command_line, seed=args.seed, task='fit-sdf', source=args.source)}")
     if args.plot:
         print(f"wrote {plot_sdf(field, args.plot, data.lo.numpy(), data.hi.numpy(), mesh, exact, title=args.source)}")
 
