@@ -65,6 +65,8 @@ def test_demonstrations_round_trip_and_the_ur5e_expert_succeeds(ur5e, tmp_path):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(FileNotFoundError, match="demonstrations not found"):
         load_demos(tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match="d.json is not a demonstrations file"):
+        load_demos(tmp_path / "d.json")
     sidecar = tmp_path / "d.json"  # metadata edited by hand: a missing dt, then a negative one
     meta = json.loads(sidecar.read_text())
     sidecar.write_text(json.dumps({k: v for k, v in meta.items() if k != "dt"}))

@@ -209,6 +209,8 @@ def save_demos(demos: ArmDemos, path: str | Path) -> Path:
 
 def load_demos(path: str | Path) -> ArmDemos:
     """Demonstrations written by :func:`save_demos` (a clear error for a missing or foreign file)."""
+    if Path(path).is_file() and Path(path).suffix != ".safetensors":
+        raise ValueError(f"{path} is not a demonstrations file: give the .safetensors `casf gen-demos` wrote")
     if not (Path(path) if Path(path).suffix == ".safetensors" else Path(f"{path}.safetensors")).is_file():  # as load_checkpoint reads it
         raise FileNotFoundError(f"demonstrations not found: {path} (make them with `casf gen-demos`)")
     tensors, meta = load_checkpoint(path, DEMOS_KIND)
