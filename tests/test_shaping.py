@@ -316,7 +316,7 @@ def test_bad_input_errors():
         CASF(Sphere([0.0, 0.0], 0.5), beta=-1.0)
     with pytest.raises(ValueError, match="schedule must be one of"):
         CASF(Sphere([0.0, 0.0], 0.5), schedule="magic")
-    with pytest.raises(ValueError, match="one entry per constraint"):
+    with pytest.raises(ValueError, match="one value per constraint"):
         CASF([Sphere([0.0, 0.0], 0.5), Box([1.0, 1.0], [0.1, 0.1])], kappa=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match="needs the velocity"):
         CASF(Sphere([0.0, 0.0], 0.5), directional=True).metric(torch.zeros(2))

@@ -40,6 +40,14 @@ def require_positive(t: Tensor, name: str, *, allow_zero: bool = False) -> None:
         raise ValueError(f"{name} must be {bound}, got {t.tolist()}")
 
 
+def per_entry(value, name: str, count: int, entry: str = "entry") -> Tensor:
+    """A (count,) float64 tensor from a scalar (repeated) or ``count`` values: a shape's radii, a constraint's gains."""
+    t = as_parameter(value, name, ndim=(0, 1))
+    if t.ndim == 1 and t.shape[0] != count:
+        raise ValueError(f"{name} must be a scalar or have one value per {entry} ({count}), got {t.shape[0]}")
+    return t.expand(count).clone()
+
+
 def require_number(value: float, name: str, *, positive: bool = False) -> float:
     """``value`` as a float, finite and >= 0 (> 0 with ``positive``): margins, noise levels, gains."""
     try:

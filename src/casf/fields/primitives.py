@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor
 
-from casf.checks import as_parameter, require_positive
+from casf.checks import as_parameter, per_entry, require_positive
 from casf.fields.base import DistanceField, perpendicular_unit, unit_or_fallback
 
 
@@ -67,15 +67,6 @@ def _points(value, name: str, count: int | None = None) -> Tensor:
     return t.expand(count, t.shape[-1]).clone()
 
 
-def _scalars(value, name: str, count: int) -> Tensor:
-    """A (K,) parameter from a scalar or (K,)."""
-    t = as_parameter(value, name, ndim=(0, 1))
-    t = t.expand(count).clone() if t.ndim == 0 else t
-    if t.shape[0] != count:
-        raise ValueError(f"{name} must be a scalar or have {count} entries, got shape {tuple(t.shape)}")
-    return t
-
-
 def _unit_rows(value, name: str, count: int | None = None) -> Tensor:
     t = _points(value, name, count)
     norm = torch.linalg.vector_norm(t, dim=-1, keepdim=True)
@@ -102,7 +93,7 @@ class Sphere(Primitive):
     def __init__(self, center, radius):
         center = _points(center, "center")
         super().__init__(center.shape[-1])
-        radius = _scalars(radius, "radius", center.shape[0])
+        radius = per_entry(radius, "radius", center.shape[0], "shape")
         require_positive(radius, "radius", allow_zero=True)
         self._set_params(center=center, radius=radius)
 
@@ -199,8 +190,8 @@ class Cylinder(Primitive):
         axis = _unit_rows(axis, "axis", k)
         if axis.shape[-1] != self.dim:
             raise ValueError(f"axis must have {self.dim} entries, got shape {tuple(axis.shape)}")
-        radius = _scalars(radius, "radius", k)
-        half_height = _scalars(half_height, "half_height", k)
+        radius = per_entry(radius, "radius", k, "shape")
+        half_height = per_entry(half_height, "half_height", k, "shape")
         require_positive(radius, "radius")
         require_positive(half_height, "half_height")
         self._set_params(center=center, axis=axis, radius=radius, half_height=half_height)
@@ -237,7 +228,7 @@ class Capsule(Primitive):
         super().__init__(a.shape[-1])
         if (torch.linalg.vector_norm(b - a, dim=-1) <= 1e-12).any():
             raise ValueError("a and b must differ (a capsule with a == b is a Sphere)")
-        radius = _scalars(radius, "radius", a.shape[0])
+        radius = per_entry(radius, "radius", a.shape[0], "shape")
         require_positive(radius, "radius", allow_zero=True)
         self._set_params(a=a, b=b, radius=radius)
 
@@ -261,7 +252,7 @@ class HalfSpace(Primitive):
         super().__init__(raw.shape[-1])
         scale = torch.linalg.vector_norm(raw, dim=-1)
         unit = _unit_rows(raw, "normal")
-        offset = _scalars(offset, "offset", raw.shape[0]) / scale
+        offset = per_entry(offset, "offset", raw.shape[0], "shape") / scale
         self._set_params(normal=unit, offset=offset)
 
     def _components(self, x: Tensor) -> tuple[Tensor, Tensor]:

@@ -9,7 +9,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from casf.checks import as_parameter, check_finite, check_points, check_same_shape, require_number, require_positive
+from casf.checks import check_finite, check_points, check_same_shape, per_entry, require_number, require_positive
 from casf.fields import ConstraintRows, DistanceField
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
@@ -152,20 +152,13 @@ class CASF(ConstraintHandler):
         k = self.constraints.num_components
         self._front = torch.compile(self._front_t, dynamic=True) if compile else self._front_t
         self._solve = torch.compile(apply_inverse_metric, dynamic=True) if compile else apply_inverse_metric
-        self.register_buffer("kappa", self._per_constraint(kappa, "kappa", k))
-        self.register_buffer("alpha", self._per_constraint(defaults["alpha"] if alpha is None else alpha, "alpha", k))
-        self.register_buffer("beta", self._per_constraint(defaults["beta"] if beta is None else beta, "beta", k))
+        self.register_buffer("kappa", per_entry(kappa, "kappa", k, "constraint"))
+        self.register_buffer("alpha", per_entry(defaults["alpha"] if alpha is None else alpha, "alpha", k, "constraint"))
+        self.register_buffer("beta", per_entry(defaults["beta"] if beta is None else beta, "beta", k, "constraint"))
         require_positive(self.kappa, "kappa")
         require_positive(self.alpha, "alpha", allow_zero=True)  # α = 0: a row without shaping
         if (self.beta <= -1.0).any():
             raise ValueError(f"beta must be > -1 (M positive definite), got {self.beta.tolist()}")
-
-    @staticmethod
-    def _per_constraint(value, name: str, k: int) -> Tensor:
-        t = as_parameter(value, name, ndim=(0, 1))
-        if t.ndim == 1 and t.shape[0] != k:
-            raise ValueError(f"{name} must be a scalar or have one entry per constraint ({k}), got {t.shape[0]}")
-        return t.expand(k).clone()
 
     def gains(self, x: Tensor, v: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(d, n, ρ, c), batch first: distances (..., K) less the margin, unit normals (..., K, D),
