@@ -210,6 +210,21 @@ def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
     assert torch.allclose(far(q, v), v, atol=1e-12) and torch.allclose(far.metric(q, v), torch.eye(robot.dof, dtype=F64).expand(64, -1, -1))
 
 
+@pytest.mark.parametrize("variant", [{}, {"escape": 6.0}, {"track": 1.0}])
+def test_each_sample_is_shaped_alike_alone_and_in_a_batch_even_inside_an_obstacle(panda, variant):
+    """Batch 1 and batch 40 take different solver paths (LAPACK batch-first, per-entry passes): each sample's shaped
+    velocity is its own either way, with states whose body points are deep inside the obstacle among them (before the
+    fix such a sample got a velocity 5x as fast as the policy's alone and 0.97x in the batch)."""
+    q = random_q(panda, 40, 0)
+    shaper = PullbackCASF(panda, Sphere(panda.body_points(panda.home[None])[0, panda.num_points // 2].tolist(), 0.15), **variant)
+    inside = (shaper.gains(q)[0][..., :shaper.num_pair_rows] < 0).any(-1)
+    assert inside.sum() >= 5  # the case at stake is present
+    v = torch.randn(40, panda.dof, generator=torch.Generator().manual_seed(1), dtype=F64)
+    batch = shaper(q, v)
+    alone = torch.cat([shaper(q[i:i + 1], v[i:i + 1]) for i in range(40)])
+    assert torch.allclose(batch, alone, atol=1e-10)
+
+
 @pytest.mark.slow
 def test_whole_body_barrier_keeps_the_elbow_out_by_mujoco_distance(panda):
     specs, link = elbow_scene(panda)

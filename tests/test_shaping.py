@@ -260,6 +260,24 @@ def test_psd_solve_matches_lapack_and_drops_dependent_rows():
     assert torch.isfinite(x).all() and torch.allclose(a @ x, b, atol=1e-9)
 
 
+def test_small_batch_solve_gives_each_system_its_own_answer_whatever_else_is_in_the_batch():
+    """A system that only just passes LAPACK's Cholesky (pivot ~4 eps) is solved as a dependent one, alone or beside
+    a singular system that fails it: the batch's make-up never picks a system's route (a whole-body metric deep inside an
+    obstacle had answers 20x apart at batch 1 and batch 40)."""
+    from casf.shaping.linalg import solve_psd_first
+
+    near = torch.tensor([[1.0, 1.0], [1.0, 1.0 + 1e-15]], dtype=F64)  # Cholesky passes, pivot 1e-15
+    singular = torch.ones(2, 2, dtype=F64)  # Cholesky fails
+    definite = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=F64)
+    a = torch.stack([near, singular, definite])
+    b = torch.tensor([[1.0, 1.0 + 1e-12], [2.0, 2.0], [1.0, -1.0]], dtype=F64)[..., None]  # the first off its range by rounding
+    together = solve_psd_first(a, b)
+    alone = torch.cat([solve_psd_first(a[i:i + 1], b[i:i + 1]) for i in range(3)])
+    assert torch.equal(together, alone)
+    assert torch.allclose(together[0], torch.tensor([[1.0], [0.0]], dtype=F64))  # the dependent unknown dropped
+    assert torch.allclose(a[2] @ together[2], b[2], atol=1e-14)
+
+
 @pytest.mark.parametrize("dim, k", [(2, 5), (3, 9), (7, 62)])
 def test_inverse_metric_routes_agree_and_take_several_right_hand_sides(dim, k, monkeypatch):
     """The small-batch route (batch-first LAPACK) equals the batch-last route (LAPACK on small batches, the

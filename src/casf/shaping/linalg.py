@@ -20,6 +20,7 @@ from torch import Tensor
 
 Entries = list[list[Tensor]]  # a[i][j] for j <= i, each of shape (...)
 SMALL_BATCH = 256  # up to this many systems, LAPACK's per-call cost beats one pass per entry
+PIVOT_TOLERANCE = 64  # × eps × A_jj: a pivot at or below this marks an unknown as dependent on the earlier ones
 
 
 def small_batch(t: Tensor) -> bool:
@@ -52,13 +53,21 @@ def solve_psd(A: Tensor, rhs: Tensor) -> Tensor:
 def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
     """X with A X = rhs, batch first: A (B, n, n) symmetric PSD, rhs (B, n, r) -> (B, n, r).
 
-    LAPACK's Cholesky, unless it reports a matrix that is not positive definite; then
-    :func:`solve_psd_entries`, which drops the dependent unknowns.
+    LAPACK's Cholesky, except for the systems whose factorisation fails or has a pivot
+    L_jj² <= ``PIVOT_TOLERANCE``·eps·A_jj: those take :func:`solve_psd_entries`, which drops the
+    dependent unknowns by that same test. So each system's answer is its own, whatever else is in
+    the batch (a system that only just passes Cholesky would otherwise get a solution amplified by
+    1/√pivot alone, and the dependency-dropping one beside a system that fails).
     """
     factor, info = torch.linalg.cholesky_ex(A)
-    if not bool(info.any()):
-        return torch.cholesky_solve(rhs, factor)
-    return _solve_batch_last(A.permute(1, 2, 0), rhs.permute(1, 2, 0)).permute(2, 0, 1)
+    diagonal = A.diagonal(dim1=-2, dim2=-1)
+    pivots = factor.diagonal(dim1=-2, dim2=-1).square()
+    dependent = (info != 0) | (pivots <= PIVOT_TOLERANCE * torch.finfo(A.dtype).eps * diagonal).any(-1)  # (B,)
+    solution = torch.cholesky_solve(rhs, factor)
+    if not bool(dependent.any()):
+        return solution
+    dropped = _solve_batch_last(A.permute(1, 2, 0), rhs.permute(1, 2, 0)).permute(2, 0, 1)
+    return torch.where(dependent[:, None, None], dropped, solution)
 
 
 def _solve_batch_last(A: Tensor, rhs: Tensor) -> Tensor:
@@ -72,13 +81,13 @@ def solve_psd_entries(a: Entries, b: list[Tensor]) -> list[Tensor]:
     Shapes: every a[i][j] is (...); b[i] is (..., ) or (r, ...) for r right-hand sides
     (broadcasting against the entries). Returns x[i] shaped like b[i].
 
-    A = L Lᵀ column by column; a pivot p_j = A_jj − Σ_{k<j} L_jk² <= 64·eps·A_jj
+    A = L Lᵀ column by column; a pivot p_j = A_jj − Σ_{k<j} L_jk² <= ``PIVOT_TOLERANCE``·eps·A_jj
     marks unknown j as dependent on the earlier ones: x_j = 0 and L's column j
     is e_j. For a consistent system (b in the range of A) the result is an
     exact solution; for definite A, the solution.
     """
     n = len(a)
-    eps = 64 * torch.finfo(a[0][0].dtype).eps
+    eps = PIVOT_TOLERANCE * torch.finfo(a[0][0].dtype).eps
     low: Entries = [[a[0][0]] * (i + 1) for i in range(n)]  # L_ij, j < i
     inv_diag: list[Tensor] = []  # 1 / L_jj, 0 for a dropped unknown
     for j in range(n):
