@@ -212,9 +212,9 @@ def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
 
 @pytest.mark.parametrize("variant", [{}, {"escape": 6.0}, {"track": 1.0}])
 def test_each_sample_is_shaped_alike_alone_and_in_a_batch_even_inside_an_obstacle(panda, variant):
-    """Batch 1 and batch 40 take different solver paths (LAPACK batch-first, per-entry passes): each sample's shaped
-    velocity is its own either way, with states whose body points are deep inside the obstacle among them (before the
-    fix such a sample got a velocity 5x as fast as the policy's alone and 0.97x in the batch)."""
+    """Each sample's shaped velocity is its own, alone or among 40, with states whose body points are deep inside the
+    obstacle among them (one LAPACK solve per call had fallen back to the dependency-dropping solver for the whole batch
+    when any system failed Cholesky: one such sample moved 5.2x as fast as the policy asked alone, 0.97x in the batch)."""
     q = random_q(panda, 40, 0)
     shaper = PullbackCASF(panda, Sphere(panda.body_points(panda.home[None])[0, panda.num_points // 2].tolist(), 0.15), **variant)
     inside = (shaper.gains(q)[0][..., :shaper.num_pair_rows] < 0).any(-1)

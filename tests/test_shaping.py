@@ -263,7 +263,7 @@ def test_psd_solve_matches_lapack_and_drops_dependent_rows():
 def test_small_batch_solve_gives_each_system_its_own_answer_whatever_else_is_in_the_batch():
     """A system that only just passes LAPACK's Cholesky (pivot ~4 eps) is solved as a dependent one, alone or beside
     a singular system that fails it: the batch's make-up never picks a system's route (a whole-body metric deep inside an
-    obstacle had answers 20x apart at batch 1 and batch 40)."""
+    obstacle had sped one sample to 5.2x the policy's speed alone and 0.97x in a batch); the gradients stay finite."""
     from casf.shaping.linalg import solve_psd_first
 
     near = torch.tensor([[1.0, 1.0], [1.0, 1.0 + 1e-15]], dtype=F64)  # Cholesky passes, pivot 1e-15
@@ -276,6 +276,9 @@ def test_small_batch_solve_gives_each_system_its_own_answer_whatever_else_is_in_
     assert torch.equal(together, alone)
     assert torch.allclose(together[0], torch.tensor([[1.0], [0.0]], dtype=F64))  # the dependent unknown dropped
     assert torch.allclose(a[2] @ together[2], b[2], atol=1e-14)
+    a_grad, b_grad = a.clone().requires_grad_(), b.clone().requires_grad_()
+    solve_psd_first(a_grad, b_grad).sum().backward()
+    assert torch.isfinite(a_grad.grad).all() and torch.isfinite(b_grad.grad).all()
 
 
 @pytest.mark.parametrize("dim, k", [(2, 5), (3, 9), (7, 62)])

@@ -63,9 +63,10 @@ def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
     diagonal = A.diagonal(dim1=-2, dim2=-1)
     pivots = factor.diagonal(dim1=-2, dim2=-1).square()
     dependent = (info != 0) | (pivots <= PIVOT_TOLERANCE * torch.finfo(A.dtype).eps * diagonal).any(-1)  # (B,)
-    solution = torch.cholesky_solve(rhs, factor)
     if not bool(dependent.any()):
-        return solution
+        return torch.cholesky_solve(rhs, factor)
+    definite = torch.where(dependent[:, None, None], torch.eye(A.shape[-1], dtype=A.dtype, device=A.device), A)
+    solution = torch.cholesky_solve(rhs, torch.linalg.cholesky_ex(definite)[0])  # refactored: a failed factor's gradient is NaN
     dropped = _solve_batch_last(A.permute(1, 2, 0), rhs.permute(1, 2, 0)).permute(2, 0, 1)
     return torch.where(dependent[:, None, None], dropped, solution)
 
