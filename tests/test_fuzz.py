@@ -157,6 +157,22 @@ def test_safe_steps_are_defined_on_degenerate_input(case, dt):
         assert ((h >= 0) & (h <= dt)).all(), name
 
 
+@FUZZ
+@given(cases())
+def test_each_sample_is_shaped_as_it_would_be_alone(case):
+    """A sample's shaped velocity does not depend on what else is in its batch, on degenerate states too (inside two
+    and three obstacles, where several constraints are blocked at once and a solve can be singular; the blocked rows
+    beyond the exact route's two had left the answer to rounding: 0.1 apart between batch 1 and batch 5)."""
+    dim, x, v = case
+    x, v = x.double().reshape(-1, dim), v.double().reshape(-1, dim)
+    scale = 1e-6 * (1.0 + v.abs().amax())  # a stiff row left in B (g < 1/√eps) costs ~g·eps of the answer: rounding, not route
+    for name, handler in make_handlers(dim).items():
+        if name.startswith("casf") and name != "casf-nonconvex":  # not the float32 network
+            together = handler(x, v)
+            alone = torch.cat([handler(x[i:i + 1], v[i:i + 1]) for i in range(len(x))])
+            assert torch.allclose(together, alone, rtol=0.0, atol=float(scale)), name
+
+
 def tiny_policy():
     from casf.policy import SFPConfig, StreamingFlowPolicy
 

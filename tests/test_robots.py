@@ -210,19 +210,20 @@ def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
     assert torch.allclose(far(q, v), v, atol=1e-12) and torch.allclose(far.metric(q, v), torch.eye(robot.dof, dtype=F64).expand(64, -1, -1))
 
 
-@pytest.mark.parametrize("variant", [{}, {"escape": 6.0}, {"track": 1.0}])
+@pytest.mark.parametrize("variant", [{}, {"escape": 6.0}, {"track": 1.0}, {"directional": True}])
 def test_each_sample_is_shaped_alike_alone_and_in_a_batch_even_inside_an_obstacle(panda, variant):
     """Each sample's shaped velocity is its own, alone or among 40, with states whose body points are deep inside the
     obstacle among them (one LAPACK solve per call had fallen back to the dependency-dropping solver for the whole batch
-    when any system failed Cholesky: one such sample moved 5.2x as fast as the policy asked alone, 0.97x in the batch)."""
+    when any system failed Cholesky: one such sample moved 5.2x as fast as the policy asked alone, 0.97x in the batch;
+    and the blocked rows beyond the exact route's two had left B to rounding), in directional mode too."""
     q = random_q(panda, 40, 0)
     shaper = PullbackCASF(panda, Sphere(panda.body_points(panda.home[None])[0, panda.num_points // 2].tolist(), 0.15), **variant)
-    inside = (shaper.gains(q)[0][..., :shaper.num_pair_rows] < 0).any(-1)
-    assert inside.sum() >= 5  # the case at stake is present
     v = torch.randn(40, panda.dof, generator=torch.Generator().manual_seed(1), dtype=F64)
+    inside = (shaper.gains(q, v)[0][..., :shaper.num_pair_rows] < 0).any(-1)
+    assert inside.sum() >= 5  # the case at stake is present
     batch = shaper(q, v)
     alone = torch.cat([shaper(q[i:i + 1], v[i:i + 1]) for i in range(40)])
-    assert torch.allclose(batch, alone, atol=1e-10)
+    assert torch.allclose(batch, alone, atol=1e-7)  # √eps: a stiff row left in B (g < 1/√eps) costs g·eps
 
 
 @pytest.mark.slow

@@ -14,9 +14,11 @@ both are exact. With m_k = √ρ_k n_k and Λ = diag(1 − ρ), Woodbury gives
 a K×K system with unit diagonal and bounded entries, even where g = ∞. For
 K > D the ``EXACT`` (= 2) constraints of largest ρ take this exact route and
 the rest enter a D×D matrix B = I + Σ_rest g_k n_k n_kᵀ:
-H⁻¹ = B⁻¹ − B⁻¹Mₛ (Λ + MₛᵀB⁻¹Mₛ)⁻¹ MₛᵀB⁻¹. B is finite unless more than two
-constraints are blocked at one state (a third one gets the stiffness 1/eps: its
-inward speed is then eps·‖v‖ rather than 0).
+H⁻¹ = B⁻¹ − B⁻¹Mₛ (Λ + MₛᵀB⁻¹Mₛ)⁻¹ MₛᵀB⁻¹. Where more than two constraints are
+(nearly) blocked at one state, an orthonormal basis of their normals' span takes the exact
+route instead (blocking each is blocking the span), so B stays well conditioned; under
+torch.compile, whose graph is fixed, a third one gets the stiffness 1/eps in B, which
+leaves B's other directions to rounding.
 
 The solve takes its inputs *batch last*: v (D, B), normals (K, D, B), ρ (K, B), c (B),
 so that every operation is a contiguous pass over the batch (see
@@ -29,7 +31,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from casf.shaping.linalg import gram, small_batch, solve_psd, solve_psd_first
+from casf.shaping.linalg import PIVOT_TOLERANCE, gram, small_batch, solve_psd, solve_psd_first
 
 EXACT = 2  # constraints on the exact (compliance) route when K > D
 
@@ -66,8 +68,9 @@ def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> 
 
     Shapes: v (D, B), or (D, R, B) for R right-hand sides under one metric; normals (K, D, B)
     unit, rho (K, B) in [0, 1], c (B,) > 0 -> like v.
-    Exact for blocked constraints (ρ = 1) when K <= D, and for K > D whenever at
-    most ``EXACT`` of them are blocked at one state; a blocked normal that
+    Exact for blocked constraints (ρ = 1) when K <= D; for K > D in eager mode whatever their number
+    (more than ``EXACT`` stiff ones at a state: their span takes the exact route, :func:`_blocked_span`),
+    under torch.compile whenever at most ``EXACT`` are blocked at one state; a blocked normal that
     depends on other blocked normals is redundant and dropped.
     """
     k, dim = normals.shape[:2]
@@ -75,15 +78,42 @@ def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> 
     if k == 1:  # Sherman–Morrison: ṽ = (v − ρ n (n·v)) / c
         n = normals[0].unsqueeze(1)
         out = (columns - rho[0] * n * _dot(n, columns)) / c
-    elif k > dim and small_batch(normals):
-        out = _inverse_few_samples(columns, normals, rho, c)
     else:
-        out = _inverse_batch_last(columns, normals, rho, c)
+        exact = min(EXACT, dim)
+        if k > dim and not torch.compiler.is_compiling() and bool((_stiff(rho).sum(0) > exact).any()):
+            normals, rho = _blocked_span(normals, rho)
+            exact = max(exact, int(rho[:dim].sum(0).amax()))  # the span's largest dimension over the batch
+        if k > dim and small_batch(normals):
+            out = _inverse_few_samples(columns, normals, rho, c, exact)
+        else:
+            out = _inverse_batch_last(columns, normals, rho, c, exact)
     return out if v.ndim == 3 else out[:, 0]
 
 
-def _inverse_batch_last(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
-    """M⁻¹ v, v (D, R, B), one contiguous pass over the batch per entry (large batches, torch.compile)."""
+def _stiff(rho: Tensor) -> Tensor:
+    """Rows (K, B) of stiffness g >= 1/√eps (ρ >= 1 − √eps): in B = I + Σ g n nᵀ each would cost B's soft directions
+    g·eps of their accuracy (forming B rounds its entries by that much), all of it where g = 1/eps (a blocked row)."""
+    return rho >= 1.0 - torch.finfo(rho.dtype).eps ** 0.5
+
+
+def _blocked_span(normals: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
+    """The rows with the stiff ones (more than ``EXACT`` at some state) replaced by an orthonormal basis of their span,
+    blocked: (normals (D + K, D, B), ρ (D + K, B)), the basis first (ρ = 1 on the span's directions, 0 on the others)
+    and the stiff rows' own ρ set to 0. Blocking each stiff normal is blocking their span, so the solve is exact with
+    the span's basis rows on its exact route and B well conditioned — where the 1/eps rows in B had left the answer to
+    rounding (0.1 apart between batch 1 and batch 5 of the same states). Eager only."""
+    stiff = _stiff(rho).to(rho.dtype)  # (K, B)
+    span = torch.einsum("kdb,kb,keb->bde", normals, stiff, normals)  # Σ_stiff n nᵀ, (B, D, D)
+    values, vectors = torch.linalg.eigh(span)  # ascending, (B, D), (B, D, D)
+    tolerance = PIVOT_TOLERANCE * torch.finfo(rho.dtype).eps * values[:, -1:]
+    blocked = (values > tolerance).to(rho.dtype).T  # (D, B)
+    basis = vectors.permute(2, 1, 0)  # (D rows, D, B): row j is the eigenvector j
+    return torch.cat([basis, normals]), torch.cat([blocked, rho * (1.0 - stiff)])
+
+
+def _inverse_batch_last(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor, exact: int = EXACT) -> Tensor:
+    """M⁻¹ v, v (D, R, B), one contiguous pass over the batch per entry (large batches, torch.compile); K > D: the
+    ``exact`` constraints of largest ρ on the exact route."""
     k, dim = normals.shape[:2]
     if k <= dim:  # every constraint on the exact route, B = I
         selected_rho = rho  # (S, B)
@@ -91,7 +121,7 @@ def _inverse_batch_last(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> T
         b_inv_m, b_inv_v = m, v
     else:  # the most blocking constraints on the exact route, the rest in B
         chosen, rest = [], rho
-        for _ in range(min(EXACT, dim)):
+        for _ in range(min(exact, dim)):
             rho_s, n_s, rest = _take_largest(rest, normals)
             chosen.append((rho_s, n_s))
         selected_rho = torch.stack([r for r, _ in chosen])
@@ -105,12 +135,12 @@ def _inverse_batch_last(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> T
     return (b_inv_v - (z.unsqueeze(1) * b_inv_m.unsqueeze(2)).sum(0)) / c
 
 
-def _inverse_few_samples(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> Tensor:
+def _inverse_few_samples(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor, exact: int = EXACT) -> Tensor:
     """M⁻¹ v for K > D on a small eager batch, v (D, R, B): the same Woodbury split as
     :func:`_inverse_batch_last` in batch-first matrix products (a third of the operations; at
     batch 1 every operation's fixed cost is what counts)."""
     _, dim, batch = normals.shape
-    exact = min(EXACT, dim)
+    exact = min(exact, dim)
     rho_s, index = rho.topk(exact, dim=0)  # (S, B)
     n_s = normals.gather(0, index.unsqueeze(1).expand(exact, dim, batch))  # (S, D, B)
     rows = normals.permute(2, 0, 1)  # (B, K, D)
