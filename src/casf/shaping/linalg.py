@@ -67,8 +67,8 @@ def solve_psd_first(A: Tensor, rhs: Tensor) -> Tensor:
         return torch.cholesky_solve(rhs, factor)
     definite = torch.where(dependent[:, None, None], torch.eye(A.shape[-1], dtype=A.dtype, device=A.device), A)
     solution = torch.cholesky_solve(rhs, torch.linalg.cholesky_ex(definite)[0])  # refactored: a failed factor's gradient is NaN
-    dropped = _solve_batch_last(A.permute(1, 2, 0), rhs.permute(1, 2, 0)).permute(2, 0, 1)
-    return torch.where(dependent[:, None, None], dropped, solution)
+    dropped = _solve_batch_last(A[dependent].permute(1, 2, 0), rhs[dependent].permute(1, 2, 0)).permute(2, 0, 1)
+    return solution.index_put((dependent,), dropped)  # the dependency-dropping solve for those systems only
 
 
 def _solve_batch_last(A: Tensor, rhs: Tensor) -> Tensor:
