@@ -25,6 +25,7 @@ from casf.cli import main
     (["bench", "lasa", "--detour-copies", "2", "--detour-decay", "0", "--quick"], "detour_decay > 0"),
     (["bench", "lasa", "--commanded-velocity", "1.5", "--quick"], "commanded_velocity must be in [0, 1], got 1.5"),
     (["bench", "lasa", "--restore-speed", "0.5", "--quick"], "restore_speed must be a finite factor >= 1 (1: off), got 0.5"),
+    (["bench", "lasa", "--side", "left", "--quick"], "argument --side: invalid choice: 'left'"),
     (["bench", "lasa", "--action-horizon", "16", "--quick"], "action_horizon must be in [1, pred_horizon - 1 = 15], got 16"),
     (["bench", "pusht", "--policy", "p", "--protocol", "sfp", "--episodes", "0"], "episodes must be a positive integer"),
     (["bench", "pusht", "--policy", "p", "--first-seed", "-5"], "first_seed must be a non-negative integer"),

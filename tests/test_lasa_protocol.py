@@ -120,6 +120,8 @@ def test_bad_protocol_values_are_errors():
         LasaProtocol(placement="random")
     with pytest.raises(ValueError, match="starts must be >= 1, got 0"):
         LasaProtocol(starts=0)
+    with pytest.raises(ValueError, match="LASA side must be one of \\('flow', 'plan'\\), got 'left'"):
+        LasaProtocol(side="left")
     for bad in (0.5, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="restore_speed must be a finite factor >= 1"):
             LasaProtocol(restore_speed=bad)
@@ -304,9 +306,10 @@ def test_the_shape_figure_draws_the_field_of_every_observation(tmp_path, observa
     assert plot_lasa_shape(run, tmp_path / "line.png", resolution=6).stat().st_size > 0
 
 
+@pytest.mark.parametrize("setting", [{"restore_speed": 2.0}, {"side": "plan"}])
 @pytest.mark.parametrize("tuning", ["train", "per-shape"])
-def test_the_speed_given_back_reaches_the_barrier_methods_and_no_other(tmp_path, tuning, monkeypatch):
-    """--restore-speed C: every barrier handler is built with restore_speed = C (and its row says so), others without."""
+def test_the_barrier_settings_reach_the_barrier_methods_and_no_other(tmp_path, tuning, setting, monkeypatch):
+    """--restore-speed C, --side plan: every barrier handler is built with the setting (and its row says so), others without."""
     import casf.bench.lasa as lasa
     from casf.methods import make_handler
 
@@ -318,13 +321,14 @@ def test_the_speed_given_back_reaches_the_barrier_methods_and_no_other(tmp_path,
 
     monkeypatch.setattr(lasa, "make_handler", recorded)
 
-    protocol = LasaProtocol(restore_speed=2.0, detour_copies=1, starts=1, ensemble=1, budget_factor=0.1, tuning=tuning)
+    ((key, value),) = setting.items()
+    protocol = LasaProtocol(**setting, detour_copies=1, starts=1, ensemble=1, budget_factor=0.1, tuning=tuning)
     tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8)
     run = lasa.run_shape("Line", ["cbf", "casf-barrier", "casf-directional"], protocol, lasa.lasa_config(protocol, **tiny),
                          tmp_path, progress=False)
     assert {m for m, _ in built} == {"cbf", "casf-barrier", "casf-directional"}
-    assert all((p.get("restore_speed") == 2.0) == (m != "cbf") for m, p in built)
-    assert [r["params"].get("restore_speed") for r in run.rows] == [None, 2.0, 2.0]
+    assert all((p.get(key) == value) == (m != "cbf") for m, p in built)
+    assert [r["params"].get(key) for r in run.rows] == [None, value, value]
 
 
 def test_tracking_references_move_the_training_demonstrations_to_the_start():

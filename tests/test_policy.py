@@ -9,6 +9,7 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -420,10 +421,14 @@ def test_bench_lasa_quick_end_to_end(tmp_path):
         assert re.fullmatch("[0-9a-f]{40}", source["commit"])
     barrier, unshaped = (next(r for r in report["rows"] if r["method"] == m) for m in ("casf-barrier", "none"))
     assert barrier["mpd"] == 0.0 and barrier["int_violation"] == 0.0 and unshaped["mpd"] > 0.0  # the obstacle is in the way
-    assert "masked F.D. vs unshaped SFP" in done.stdout
+    assert "masked F.D. vs unshaped SFP" in done.stdout and "below the CBF-QP's from the same start (paired)" in done.stdout
+    cbf = next(r for r in report["rows"] if r["method"] == "cbf")["masked_frechet_per_start"]
+    for row in report["rows"]:  # the mean is over the starts listed; the paired count compares them start by start
+        per_start = row["masked_frechet_per_start"]
+        assert len(per_start) == row["starts"] and np.nanmean(per_start) == pytest.approx(row["masked_frechet"])
+        assert row["starts_below_cbf"] == sum(a < b for a, b in zip(per_start, cbf))
+    assert next(r for r in report["rows"] if r["method"] == "cbf")["starts_below_cbf"] == 0
     assert (tmp_path / "plots" / "lasa_Sshape.png").stat().st_size > 10_000
-    import numpy as np
-
     saved = np.load(tmp_path / "t.npz")
     assert {"Sshape/ground_truth", "Sshape/none", "Sshape/casf-barrier"} <= set(saved.files)
 

@@ -238,7 +238,7 @@ def _lasa_setup(args):
     if args.steps_per_action is not None:
         overrides["steps_per_action"] = args.steps_per_action
     chosen = ("observation", "placement", "tuning", "starts", "start_copies", "start_sigma", "detour_copies", "detour_sigma",
-              "detour_decay", "ensemble", "commanded_velocity", "restore_speed")
+              "detour_decay", "ensemble", "commanded_velocity", "restore_speed", "side")
     values = {k: getattr(args, k) for k in chosen if getattr(args, k, None) is not None}  # unset: LasaProtocol's default
     if args.quick:
         values.setdefault("ensemble", 1)  # a smoke test trains one small policy
@@ -432,6 +432,9 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--restore-speed", type=float, metavar="C",
                         help="the barrier methods give back the speed their shaping took, up to C times the shaped speed "
                              "(CASF restore_speed; default 1: off; the bound on the approach grows by C, zero violation stays)")
+    parser.add_argument("--side", choices=("flow", "plan"),
+                        help="which way round the barrier methods go (CASF side): flow (default), the way the shaped flow "
+                             "slides; plan, towards where the policy's nominal plan leaves the obstacle")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

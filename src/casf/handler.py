@@ -47,6 +47,16 @@ class ConstraintHandler(nn.Module):
         check_finite(v, "v")
         return self._shape(x, v)
 
+    @property
+    def wants_plan(self) -> bool:
+        """Whether the handler shapes by the nominal plan (:meth:`with_plan`); a streaming policy then integrates its
+        unshaped field over each plan's flow time first (CASF's ``side="plan"``)."""
+        return False
+
+    def with_plan(self, plan: Tensor) -> ConstraintHandler:
+        """The handler for one plan whose nominal (unshaped) path is ``plan`` (B, P, D); this default ignores it."""
+        return self
+
     def euler_step(self, x: Tensor, v: Tensor, dt: Tensor | float, deadline: float | None = None) -> tuple[Tensor, Tensor]:
         """One Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt; x, v (..., D), dt scalar or (...).
 

@@ -44,6 +44,7 @@ from casf.fields.spec import field_from_spec
 from casf.handler import ConstraintHandler
 from casf.methods import BARRIER_METHODS, make_handler
 from casf.policy import FlowController, PolicyEnsemble, SFPConfig, StreamingFlowPolicy, load_policy, save_policy, train_policy
+from casf.shaping.casf import SIDES
 
 CACHE_VERSION = 1  # bump when data preparation changes, so cached policies retrain
 DISPLACED_SIGMA0 = 0.1  # the flow tube (normalised units) when training with displaced observations
@@ -98,9 +99,11 @@ class LasaProtocol:
     # chosen on validation folds 5 and 4 over seeds 0–2 (docs/experiments.md, "LASA: observing the commanded velocity")
     restore_speed: float = 1.0  # the barrier methods give back the speed their shaping took, up to this factor (CASF's
     # restore_speed; 1: off — measured on validation folds 5 and 4, not kept: docs/experiments.md, "LASA: the speed given back")
+    side: str = "flow"  # which way round the barrier methods go (CASF's side): "flow", or "plan" — where the policy's
+    # nominal plan leaves the obstacle
 
     def __post_init__(self):
-        choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS}
+        choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS, "side": SIDES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"LASA {name} must be one of {allowed}, got {getattr(self, name)!r}")
@@ -152,10 +155,11 @@ TUNING_GRIDS = {
 
 def method_params(method: str, params: dict, protocol: LasaProtocol) -> dict:
     """The parameters a method runs with under the protocol: ``params``, and for the barrier methods the protocol's
-    ``restore_speed`` where it is on."""
-    if method in BARRIER_METHODS and protocol.restore_speed != 1.0:
-        return {**params, "restore_speed": protocol.restore_speed}
-    return params
+    ``restore_speed`` where it is on and its ``side`` where it is not the flow's."""
+    if method not in BARRIER_METHODS:
+        return params
+    return {**params, **({"restore_speed": protocol.restore_speed} if protocol.restore_speed != 1.0 else {}),
+            **({"side": protocol.side} if protocol.side != "flow" else {})}
 
 
 def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:
@@ -461,6 +465,7 @@ def _evaluate(paths: np.ndarray, unshaped: np.ndarray, truth: np.ndarray, cleara
     mean = lambda key: float(np.nanmean([m[key] for m in per])) if not all(np.isnan(m[key]) for m in per) else float("nan")  # noqa: E731
     return {
         "masked_frechet": mean("masked_frechet"), "masked_frechet_std": float(np.nanstd([m["masked_frechet"] for m in per])),
+        "masked_frechet_per_start": [m["masked_frechet"] for m in per],
         "masked_frechet_gt": mean("masked_frechet_gt"), "frechet_gt": mean("frechet_gt"),
         "frechet_gt_first_start": per[0]["frechet_gt"], "masked_frechet_first_start": per[0]["masked_frechet"],
         "mpd": max(m["mpd"] for m in per), "int_violation": mean("int_violation"),
@@ -525,6 +530,10 @@ def run_shape(name: str, methods: Sequence[str], protocol: LasaProtocol, config:
         rows.append({"task": name, "method": method, **metrics, "masked_frechet_floor": floor, **references,
                      "params": chosen[method], "tuning": tuning,
                      "placement": protocol.placement, "test_demo_crosses_obstacle": crosses})
+    if "cbf" in methods:  # paired: the same start under both, so which way round each went is compared like with like
+        cbf = np.array(next(r for r in rows if r["method"] == "cbf")["masked_frechet_per_start"])
+        for row in rows:
+            row["starts_below_cbf"] = int((np.array(row["masked_frechet_per_start"]) < cbf).sum())
     return ShapeRun(rows, paths, truth, shape, specs, policy, chosen, protocol.observation, starts)
 
 
@@ -537,6 +546,7 @@ TABLE_METRICS = (
     ("goal_distance", "final distance to goal"),
     ("success", "success rate over the starts"),
     ("masked_frechet_std", "masked F.D. vs unshaped, std over the starts"),
+    ("starts_below_cbf", "starts whose masked F.D. is below the CBF-QP's from the same start (paired)"),
     ("frechet_gt", "Fréchet to the held-out demo, unshaped row = tracking without shaping; below: the training demos moved to each start"),
     ("early_at_goal", "rollouts at the goal before 0.9 x the demo's length (the prototype rejects them)"),
 )
@@ -556,13 +566,17 @@ def format_table(rows: list[dict]) -> str:
     rollouts from every start, except M.P.D. and min clearance (the worst start). Under the masked F.D. a line
     "(geometry floor)": the unshaped rollouts pressed onto the obstacles' boundary (:func:`pressed_onto_boundary`);
     under the Fréchet distance to the held-out demonstration the training demonstrations moved to each start, their
-    mean and the nearest in hindsight (:func:`tracking_references`).
+    mean and the nearest in hindsight (:func:`tracking_references`). Where the CBF-QP ran, each method's starts whose
+    masked F.D. is below the CBF-QP's from the same start: a mean can be decided by a few starts that went the other
+    way round.
     """
     shapes = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     width = max(10, *(len(s) for s in shapes))
     lines = []
     for key, title in TABLE_METRICS:
+        if not all(key in r for r in rows):  # a paired count needs the CBF-QP among the methods
+            continue
         lines.append(f"{title}")
         lines.append(f"  {'method':<17}" + "".join(f"{s[:width]:>{width + 1}}" for s in shapes) + f"{'mean':>{width + 1}}")
         for m in methods:

@@ -85,11 +85,14 @@ class FlowController(nn.Module):
             self.commanded_velocity = v = velocity(a, t)
             return v
 
+        shaper = NoShaping() if handler is None else handler
+        if handler is not None and handler.wants_plan:
+            shaper = handler.with_plan(_nominal_plan(velocity, start, step, dt, (c.pred_horizon - 1) * c.steps_per_action))
+
         def field(a: Tensor, t: float) -> Tensor:
             v = nominal(a, t)
-            return v if handler is None else handler(a, v)
+            return v if handler is None else shaper(a, v)
 
-        shaper = NoShaping() if handler is None else handler
         a, t = start, 0.0
         for _ in range(horizon):
             deadline = None if self.substep_budget is None else time.perf_counter() + self.substep_budget
@@ -123,3 +126,14 @@ class FlowController(nn.Module):
                 return action
         self._plan = self.stream(torch.stack(self._history, dim=1), start, handler)
         return next(self._plan)
+
+
+def _nominal_plan(velocity: Velocity, start: Tensor, step: Callable, dt: float, steps: int) -> Tensor:
+    """The plan's path without shaping, (B, steps + 1, D): the field integrated from ``start`` (B, D) over the plan's whole
+    flow time, t ∈ [0, 1] (what a handler that shapes by the plan reads, :meth:`casf.ConstraintHandler.with_plan`)."""
+    a, t, points = start, 0.0, [start]
+    for _ in range(steps):
+        a = step(velocity, a, t, dt)
+        t += dt
+        points.append(a)
+    return torch.stack(points, dim=1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import time
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -10,14 +11,16 @@ import torch
 from torch import Tensor
 
 from casf.checks import check_finite, check_points, check_same_shape, per_entry, require_number, require_positive
-from casf.fields import ConstraintRows, DistanceField
+from casf.fields import ConstraintRows, DistanceField, FieldStack
 from casf.handler import ConstraintHandler
 from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
+from casf.shaping.side import PlanExits, plan_exits, toward_exit
 from casf.shaping.steps import approach_rounding, slide, step_bound
 
 PerConstraint = float | Sequence[float] | Tensor  # one value for every constraint, or one per constraint (K,)
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
+SIDES = ("flow", "plan")  # which way round a blocked flow goes: its own tangential part's, or the nominal plan's exit
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
 MAX_SHRINKS = 30  # failed end-of-step checks before the sample holds (halving: 2⁻³⁰ ≈ 1e-9)
 CHECK_ROUNDING = 16  # × eps: a checked distance's own rounding (3.6e-15 in float64), not a loss ...
@@ -79,6 +82,13 @@ class CASF(ConstraintHandler):
     computed from the velocity executed, is unchanged. Velocities the shaping did not slow (departing
     ones in directional mode; the tangential speed-up of β < 0) are left as they are.
 
+    ``side="plan"`` (beyond the paper; fields only): where the nominal plan of a streaming policy goes through a
+    constraint and the nominal velocity does not head towards where the plan leaves it, the shaped velocity's
+    tangential part is turned towards that exit and given back the speed the shaping took, weighted by the influence
+    (:mod:`casf.shaping.side`; ``gate_width`` is the cosine beyond which v already heads there); the approach to that
+    constraint and the safe Euler step are unchanged. The policy passes each plan's nominal path (:meth:`with_plan`); without one, or with
+    ``side="flow"`` (the default), the flow goes round the way its own tangential part points.
+
     ``directional=True`` (beyond the paper): each constraint's term is gated
     by g(s_k), s_k = −(n_k·v)/‖v‖ the cosine of the approach angle
     (:func:`approach_gate`): velocities moving away from or along a constraint
@@ -104,6 +114,7 @@ class CASF(ConstraintHandler):
         tangent_floor: lower bound of c = 1 + Σ w β.
         restore_speed: c >= 1, the most a slowed velocity is sped back up towards ‖v‖ (1: off).
         slide: spend a short Euler step's remaining time along the binding constraint (barrier schedule).
+        side: ``"flow"`` or ``"plan"``: which way round a blocked flow goes (above).
         compile: run the two stages (fields and gains; the solve) through ``torch.compile``
             with dynamic batch size. Compiled separately on purpose: fused into one graph,
             inductor recomputes the normals inside every entry of the D×D system (6× slower).
@@ -128,11 +139,19 @@ class CASF(ConstraintHandler):
         tangent_floor: float = 0.25,
         restore_speed: float = 1.0,
         slide: bool = False,
+        side: str = "flow",
         compile: bool = False,
     ):
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        if side not in SIDES:
+            raise ValueError(f"side must be one of {SIDES}, got {side!r}")
         super().__init__(fields)
+        if side == "plan" and not isinstance(self.constraints, FieldStack):
+            raise ValueError("side='plan' needs distance fields (a row per component, the same at every state), "
+                             "not a constraint set such as a robot's")
+        self.side = side
+        self._exits: PlanExits | None = None  # set on the copy that :meth:`with_plan` makes for one plan
         self.schedule = schedule
         self.directional = bool(directional)
         if not 0.0 < gate_width <= 1.0:
@@ -159,6 +178,24 @@ class CASF(ConstraintHandler):
         require_positive(self.alpha, "alpha", allow_zero=True)  # α = 0: a row without shaping
         if (self.beta <= -1.0).any():
             raise ValueError(f"beta must be > -1 (M positive definite), got {self.beta.tolist()}")
+
+    @property
+    def wants_plan(self) -> bool:
+        return self.side == "plan"
+
+    def with_plan(self, plan: Tensor) -> CASF:
+        """A copy of this handler (sharing its buffers) that turns sliding velocities towards where the nominal
+        ``plan`` (B, P, D) leaves each constraint (``side="plan"``); with ``side="flow"`` the handler itself."""
+        if self.side != "plan":
+            return self
+        if plan.ndim != 3 or plan.shape[-1] != self.dim:
+            raise ValueError(f"plan must have shape (B, P, {self.dim}), got {tuple(plan.shape)}")
+        check_finite(plan, "plan")
+        points = plan.permute(2, 1, 0)  # (D, P, B)
+        d = _less_margin(self.constraints.rows_t(points.reshape(self.dim, -1)), self.margin).d  # (R, P·B)
+        view = copy.copy(self)
+        view._exits = plan_exits(d.reshape(d.shape[0], *points.shape[1:]), points.transpose(0, 1))
+        return view
 
     def gains(self, x: Tensor, v: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         """(d, n, ρ, c), batch first: distances (..., K) less the margin, unit normals (..., K, D),
@@ -353,9 +390,15 @@ class CASF(ConstraintHandler):
         return rows, terms, gate, rho, c
 
     def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
-        """Batch last: ṽ (D, B) and the rows it was shaped by."""
-        rows, _, _, rho, c = self._metric_t(xt, vt)
-        return self._restored_t(vt, self._solve(vt, rows.n, rho, c)), rows
+        """Batch last: ṽ (D, B) and the rows it was shaped by (turned towards the plan's exits when it has them)."""
+        rows, terms, _, rho, c = self._metric_t(xt, vt)
+        ut = self._restored_t(vt, self._solve(vt, rows.n, rho, c))
+        if self._exits is None:
+            return ut, rows
+        if self._exits.points.shape[-1] != xt.shape[-1]:
+            raise ValueError(f"this handler was given a plan for {self._exits.points.shape[-1]} samples, "
+                             f"and is asked about {xt.shape[-1]}")
+        return toward_exit(ut, vt, xt, rows.n, terms.influence, self._exits, self.gate_width), rows
 
     def _restored_t(self, vt: Tensor, ut: Tensor) -> Tensor:
         """Batch last: the shaped velocity ut (D, B) with the speed the shaping took from vt (D, B) given back,
