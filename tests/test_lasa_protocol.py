@@ -421,7 +421,8 @@ def test_the_sweep_scores_validation_folds_from_their_held_out_starts(monkeypatc
     assert len(trained) == 1  # refused before the first fold trained
 
     # a candidate runs with the rule's other settings, as the benchmark runs it: the barrier keeps its float32 margin
+    # and the protocol's side
     built.clear()
     monkeypatch.setattr(lasa_sweep, "candidates", lambda: {"casf-barrier": [{"kappa": 20.0, "alpha": 0.2, "beta": 0.0}]})
     lasa_sweep.sweep(["Line"], ["casf-barrier"], protocol, config, tmp_path, progress=False, log=lambda _: None, folds=[5])
-    assert built == [{"kappa": 20.0, "alpha": 0.2, "beta": 0.0, "margin": METHOD_PARAMS["casf-barrier"]["margin"]}]
+    assert built == [{"kappa": 20.0, "alpha": 0.2, "beta": 0.0, "margin": METHOD_PARAMS["casf-barrier"]["margin"], "side": "plan"}]

@@ -433,8 +433,8 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the barrier methods give back the speed their shaping took, up to C times the shaped speed "
                              "(CASF restore_speed; default 1: off; the bound on the approach grows by C, zero violation stays)")
     parser.add_argument("--side", choices=("flow", "plan"),
-                        help="which way round the barrier methods go (CASF side): flow (default), the way the shaped flow "
-                             "slides; plan, towards where the policy's nominal plan leaves the obstacle")
+                        help="which way round the barrier methods go (CASF side): plan (default), towards where the policy's "
+                             "nominal plan leaves the obstacle; flow, the way the shaped flow slides (the rule before)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 

@@ -99,8 +99,9 @@ class LasaProtocol:
     # chosen on validation folds 5 and 4 over seeds 0–2 (docs/experiments.md, "LASA: observing the commanded velocity")
     restore_speed: float = 1.0  # the barrier methods give back the speed their shaping took, up to this factor (CASF's
     # restore_speed; 1: off — measured on validation folds 5 and 4, not kept: docs/experiments.md, "LASA: the speed given back")
-    side: str = "flow"  # which way round the barrier methods go (CASF's side): "flow", or "plan" — where the policy's
-    # nominal plan leaves the obstacle
+    side: str = "plan"  # which way round the barrier methods go (CASF's side): "plan", where the policy's nominal plan
+    # leaves the obstacle, or "flow", the way the shaped flow slides (the rule before); chosen on validation folds 5 and 4
+    # (docs/experiments.md, "LASA: which way round")
 
     def __post_init__(self):
         choices = {"observation": OBSERVATIONS, "placement": PLACEMENTS, "tuning": TUNINGS, "side": SIDES}
@@ -155,7 +156,7 @@ TUNING_GRIDS = {
 
 def method_params(method: str, params: dict, protocol: LasaProtocol) -> dict:
     """The parameters a method runs with under the protocol: ``params``, and for the barrier methods the protocol's
-    ``restore_speed`` where it is on and its ``side`` where it is not the flow's."""
+    ``restore_speed`` where it is on and its ``side`` where it is not the flow's (CASF's default)."""
     if method not in BARRIER_METHODS:
         return params
     return {**params, **({"restore_speed": protocol.restore_speed} if protocol.restore_speed != 1.0 else {}),

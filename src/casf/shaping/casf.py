@@ -86,8 +86,9 @@ class CASF(ConstraintHandler):
     constraint and the nominal velocity does not head towards where the plan leaves it, the shaped velocity's
     tangential part is turned towards that exit and given back the speed the shaping took, weighted by the influence
     (:mod:`casf.shaping.side`; ``gate_width`` is the cosine beyond which v already heads there); the approach to that
-    constraint and the safe Euler step are unchanged. The policy passes each plan's nominal path (:meth:`with_plan`); without one, or with
-    ``side="flow"`` (the default), the flow goes round the way its own tangential part points.
+    constraint and the safe Euler step are unchanged. The policy passes each plan's nominal path
+    (:meth:`with_plan`); without one, or with ``side="flow"`` (the default), the flow goes round the way its own
+    tangential part points.
 
     ``directional=True`` (beyond the paper): each constraint's term is gated
     by g(s_k), s_k = −(n_k·v)/‖v‖ the cosine of the approach angle

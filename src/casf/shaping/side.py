@@ -4,7 +4,8 @@ Shaping is local. Where a flow meets an obstacle head-on, the metric slows the a
 along the surface the way its own tangential part points there — which can be the long way round: on LASA's
 Worm the flow climbs into the obstacle and slides up and over it, while the unshaped path, through the obstacle,
 comes out low on the far side. A streaming policy knows where it was heading: its nominal plan, the unshaped
-field integrated over the plan's flow time, goes through constraint k and leaves it at an exit point e_k. Where
+field integrated over the plan's flow time, goes through constraint k and leaves it at an exit point e_k (a plan
+that ends inside stands for its exit with its last point: the way through can be longer than the plan). Where
 the nominal velocity v does not already head towards that exit, ``side="plan"`` turns the shaped velocity u's
 tangential part round and gives the speed the shaping took back along the tangent towards the exit (batch
 last; per sample the most influential crossing row k):
@@ -22,7 +23,8 @@ any local shaping stalls) leaves along the surface towards the exit at v's speed
 nothing changes; a plan that does not enter it changes nothing. ‖u″‖ <= max(‖u‖, ‖v‖). n_k·u is unchanged,
 so the barrier's bound on the approach to k holds as before; the safe Euler step is computed from the
 velocity executed, so every constraint keeps its discrete-time guarantee (a turned part that approaches
-another constraint shortens the steps, it does not cross it).
+another constraint shortens the steps, it does not cross it). Where the plan ends inside near the constraint's
+middle, straight ahead, the side it gives is a coin toss (LASA's Zshape: 3–4 of 10 starts the long way round).
 """
 
 from __future__ import annotations
