@@ -60,16 +60,16 @@ def plan_exits(d: Tensor, plan: Tensor) -> PlanExits:
 
 def toward_exit(u: Tensor, v: Tensor, x: Tensor, normals: Tensor, influence: Tensor, exits: PlanExits, width: float) -> Tensor:
     """u″ (D, B): the shaped velocity u (D, B) turned towards the exit of its most influential crossing row, with the
-    speed the shaping took from the nominal v (D, B) given back along it, where v does not head there by a cosine of
-    ``width`` already; x (D, B) the state, normals (R, D, B), influence w (R, B)."""
+    speed the shaping took from the nominal v (D, B) given back along it, where v neither heads there nor departs from
+    the row by a cosine of ``width`` already; x (D, B) the state, normals (R, D, B), influence w (R, B)."""
+    tiny = torch.finfo(u.dtype).tiny
     offset = exits.points - x.unsqueeze(0)  # e_k − x, (R, D, B)
     tangent = offset - normals * (normals * offset).sum(1, keepdim=True)  # P_k (e_k − x)
     length = tangent.norm(dim=1)  # (R, B)
     weight = influence * (exits.crosses & (length > 0)).to(u.dtype)  # (R, B)
     pick = torch.zeros_like(weight).scatter_(0, weight.max(0, keepdim=True).indices, 1.0)  # (R, B)
-    t = (pick.unsqueeze(1) * tangent).sum(0) / (pick * length).sum(0).clamp_min(torch.finfo(u.dtype).tiny)  # (D, B)
+    t = (pick.unsqueeze(1) * tangent).sum(0) / (pick * length).sum(0).clamp_min(tiny)  # (D, B)
     speed = (v * v).sum(0).sqrt()
-    tiny = torch.finfo(u.dtype).tiny
     heading = (v * t).sum(0) / speed.clamp_min(tiny)  # the cosine of v towards the exit ...
     departing = (v * (pick.unsqueeze(1) * normals).sum(0)).sum(0) / speed.clamp_min(tiny)  # ... and away from the row
     share = (pick * weight).sum(0) * approach_gate(width - heading, width) * approach_gate(width - departing, width)  # λ (B,)
