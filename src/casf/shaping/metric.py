@@ -57,9 +57,14 @@ def _dot(a: Tensor, b: Tensor) -> Tensor:
     return (a * b).sum(0)
 
 
+def largest_onehot(values: Tensor) -> Tensor:
+    """(K, B) -> (K, B): 1 at each sample's largest entry over the rows (the first of ties), 0 elsewhere."""
+    return torch.zeros_like(values).scatter_(0, values.max(0, keepdim=True).indices, 1.0)  # max: 8× faster than argmax
+
+
 def _take_largest(rho: Tensor, normals: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The constraint of largest ρ per sample: (ρ_s (B), n_s (D, B), ρ with that entry zeroed (K, B))."""
-    onehot = torch.zeros_like(rho).scatter_(0, rho.max(0, keepdim=True).indices, 1.0)  # (K, B); max: 8× argmax
+    onehot = largest_onehot(rho)  # (K, B)
     return (rho * onehot).sum(0), (normals * onehot.unsqueeze(1)).sum(0), rho * (1.0 - onehot)
 
 
@@ -80,8 +85,9 @@ def apply_inverse_metric(v: Tensor, normals: Tensor, rho: Tensor, c: Tensor) -> 
         out = (columns - rho[0] * n * _dot(n, columns)) / c
     else:
         exact = min(EXACT, dim)
-        if k > dim and not torch.compiler.is_compiling() and bool((_stiff(rho).sum(0) > exact).any()):
-            normals, rho = _blocked_span(normals, rho)
+        stiff = None if k <= dim or torch.compiler.is_compiling() else _stiff(rho)
+        if stiff is not None and bool((stiff.sum(0) > exact).any()):
+            normals, rho = _blocked_span(normals, rho, stiff)
             exact = max(exact, int(rho[:dim].sum(0).amax()))  # the span's largest dimension over the batch
         if k > dim and small_batch(normals):
             out = _inverse_few_samples(columns, normals, rho, c, exact)
@@ -96,13 +102,14 @@ def _stiff(rho: Tensor) -> Tensor:
     return rho >= 1.0 - torch.finfo(rho.dtype).eps ** 0.5
 
 
-def _blocked_span(normals: Tensor, rho: Tensor) -> tuple[Tensor, Tensor]:
-    """The rows with the stiff ones (more than ``EXACT`` at some state) replaced by an orthonormal basis of their span,
-    blocked: (normals (D + K, D, B), ρ (D + K, B)), the basis first (ρ = 1 on the span's directions, 0 on the others)
+def _blocked_span(normals: Tensor, rho: Tensor, stiff: Tensor) -> tuple[Tensor, Tensor]:
+    """The rows with the stiff ones (``stiff`` (K, B) from :func:`_stiff`; more than ``EXACT`` at some state) replaced by
+    an orthonormal basis of their span, blocked: (normals (D + K, D, B), ρ (D + K, B)), the basis first (ρ = 1 on the
+    span's directions, 0 on the others)
     and the stiff rows' own ρ set to 0. Blocking each stiff normal is blocking their span, so the solve is exact with
     the span's basis rows on its exact route and B well conditioned — where the 1/eps rows in B had left the answer to
     rounding (0.1 apart between batch 1 and batch 5 of the same states). Eager only."""
-    stiff = _stiff(rho).to(rho.dtype)  # (K, B)
+    stiff = stiff.to(rho.dtype)  # (K, B)
     span = torch.einsum("kdb,kb,keb->bde", normals, stiff, normals)  # Σ_stiff n nᵀ, (B, D, D)
     values, vectors = torch.linalg.eigh(span)  # ascending, (B, D), (B, D, D)
     tolerance = PIVOT_TOLERANCE * torch.finfo(rho.dtype).eps * values[:, -1:]

@@ -34,6 +34,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from casf.shaping.metric import largest_onehot
 from casf.shaping.schedules import approach_gate
 
 
@@ -67,7 +68,7 @@ def toward_exit(u: Tensor, v: Tensor, x: Tensor, normals: Tensor, influence: Ten
     tangent = offset - normals * (normals * offset).sum(1, keepdim=True)  # P_k (e_k − x)
     length = tangent.norm(dim=1)  # (R, B)
     weight = influence * (exits.crosses & (length > 0)).to(u.dtype)  # (R, B)
-    pick = torch.zeros_like(weight).scatter_(0, weight.max(0, keepdim=True).indices, 1.0)  # (R, B)
+    pick = largest_onehot(weight)  # (R, B)
     t = (pick.unsqueeze(1) * tangent).sum(0) / (pick * length).sum(0).clamp_min(tiny)  # (D, B)
     speed = (v * v).sum(0).sqrt()
     heading = (v * t).sum(0) / speed.clamp_min(tiny)  # the cosine of v towards the exit ...
