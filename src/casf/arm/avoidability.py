@@ -16,7 +16,7 @@ q*(0) it tracks the plan's hand path x*(t), at every control step a few iteratio
 controller too, one QP per step, but one given the exact hand path and a hard clearance row: where
 it fails, a shaper that only sees the policy's velocity has little hope of keeping the hand on the
 path (evidence, not a proof: trajectory optimisation over the whole joint path with restarts agreed
-on the seeds it was tried on, README). The obstacle is *avoidable* if the hand stays within ``tolerance`` of
+on the seeds it was tried on, docs/arm.md). The obstacle is *avoidable* if the hand stays within ``tolerance`` of
 x*(t) at every step (the QP keeps the clearance). The QP is solved in whitened variables
 u = Lᵀ δq (P = L Lᵀ), where it is the closest point to v = −L⁻¹ c under half-spaces, by
 :func:`casf.baselines.halfspace_qp.solve_halfspace_qp` (closed form for one active row, daqp
