@@ -23,8 +23,8 @@ any local shaping stalls) leaves along the surface towards the exit at v's speed
 nothing changes; a plan that does not enter it changes nothing. ‖u″‖ <= max(‖u‖, ‖v‖). n_k·u is unchanged,
 so the barrier's bound on the approach to k holds as before; the safe Euler step is computed from the
 velocity executed, so every constraint keeps its discrete-time guarantee (a turned part that approaches
-another constraint shortens the steps, it does not cross it). Where the plan ends inside near the constraint's
-middle, straight ahead, the side it gives is a coin toss (LASA's Zshape: 3–4 of 10 starts the long way round).
+another constraint shortens the steps, it does not cross it). Where the plan goes straight through the
+constraint's middle, the side it gives is a coin toss (LASA's Zshape: 3–4 of 10 starts the long way round).
 """
 
 from __future__ import annotations
