@@ -9,6 +9,7 @@ import mujoco
 import numpy as np
 import pytest
 import torch
+from torch._dynamo.utils import counters
 
 from casf import CBFQP, PullbackCASF, Robot, Sphere
 from casf.bench.arm_barrier import elbow_scene, elbow_starts, push_elbow, run_arm_barrier
@@ -441,7 +442,7 @@ def test_arm_speed_rows_time_calls_at_alternating_configurations(monkeypatch):
 
     seen = []
     original = RobotConstraints.rows_t
-    monkeypatch.setattr(RobotConstraints, "rows_t", lambda self, qt: seen.append(qt.clone()) or original(self, qt))
+    monkeypatch.setattr(RobotConstraints, "rows_t", lambda self, qt, *frames: seen.append(qt.clone()) or original(self, qt, *frames))
     rows = speed.run_arm_speed(robots=("panda",), obstacles=2, batches=(1, 3), methods=("casf-barrier",), min_time=0.01)
     assert [(r["method"], r["batch"]) for r in rows] == [("casf-barrier", 1), ("casf-barrier", 3)]
     assert all(r["us_per_call"] > 0 and r["points"] == 105 for r in rows)
@@ -576,3 +577,19 @@ def test_the_robot_figure_puts_its_obstacle_just_above_the_elbow(tmp_path):
     assert float(gaps.min()) == pytest.approx(0.01, abs=1e-6) and float(centre[2]) > float(points[:, 2].max())
     image = iio.imread(plot_robot("panda", tmp_path / "panda.png"))
     assert image.ndim == 3 and image.std() > 5
+
+
+def test_compiled_whole_body_shaping_keeps_the_robots_kinematics_outside_its_graph(panda):
+    """torch.compile's stage of a robot's shaper gets the frames from ``prepare_t`` (MuJoCo's C kinematics at a small
+    batch), so no graph break cuts it; it shapes as the eager shaper does."""
+    specs, _ = elbow_scene(panda)
+    fields = scene_fields(specs)
+    q, v = random_q(panda, 1, 7, spread=0.1), torch.randn(1, panda.dof, generator=torch.Generator().manual_seed(7), dtype=F64)
+    eager = PullbackCASF(panda, fields, schedule="barrier")
+    compiled = PullbackCASF(panda, fields, schedule="barrier", compile=True)
+    qt = q.T.contiguous()
+    assert torch.equal(compiled.constraints.rows_t(qt, compiled.constraints.prepare_t(qt)).d, compiled.constraints.rows_t(qt).d)
+    counters.clear()
+    shaped = compiled(q, v)
+    assert not counters["graph_break"], dict(counters["graph_break"])
+    assert torch.allclose(shaped, eager(q, v), rtol=1e-9, atol=1e-12)

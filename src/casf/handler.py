@@ -22,7 +22,8 @@ class ConstraintHandler(nn.Module):
 
     Args:
         fields: one distance field or a list of them (None for handlers that need none), or an
-            already built constraint set (an ``nn.Module`` with ``rows_t``, e.g. a robot's).
+            already built constraint set (an ``nn.Module`` with ``rows_t``, e.g. a robot's; one with ``prepare_t``
+            too has what that returns at x passed to ``rows_t(x, prepared)``, computed outside torch.compile).
     """
 
     def __init__(self, fields: DistanceField | Sequence[DistanceField] | nn.Module | None = None):

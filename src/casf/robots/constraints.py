@@ -87,14 +87,24 @@ class RobotConstraints(nn.Module):
         self._last_pairs = LastAnswer()  # of the last _pairs call
 
     # ---- what the shapers call (batch last) ----
-    def rows_t(self, qt: Tensor) -> ConstraintRows:
-        """qt (Q, B) -> rows: the nearest pairs, then the joint limits (d (R, B), n (R, Q, B), rate, curvature, checked, far)."""
+    def prepare_t(self, qt: Tensor) -> tuple[Tensor, ...] | None:
+        """The robot's frames at qt (Q, B) where MuJoCo's C kinematics computes them (a small CPU batch,
+        :meth:`casf.robots.Robot.frames`), for :meth:`rows_t`, before a compiled stage, which that C call would cut
+        in pieces (at batch 1 a third of the compiled shaping call: the pieces' guards, not the kinematics); None
+        elsewhere (the torch kernel is traced into the stage) and without workspace obstacles."""
+        q = qt.T
+        return self.robot.frames(q) if self.workspace is not None and self.robot._small_cpu(q) else None
+
+    def rows_t(self, qt: Tensor, frames: tuple[Tensor, ...] | None = None) -> ConstraintRows:
+        """qt (Q, B) -> rows: the nearest pairs, then the joint limits (d (R, B), n (R, Q, B), rate, curvature, checked, far);
+        ``frames`` those of :meth:`prepare_t` at qt, computed here when not given."""
         q = qt.T
         parts_d, parts_n, parts_rate, parts_curv = [], [], [], []
         checked = far = None
         if self.workspace is not None:
-            _, _, axes, anchors = self.robot.frames(q)
-            x, d_all, n_all = self._pairs(q)  # (B, P, 3), (B, P·K), (B, P·K, 3)
+            frames = self.robot.frames(q) if frames is None else frames
+            _, _, axes, anchors = frames
+            x, d_all, n_all = self._pairs(q, frames)  # (B, P, 3), (B, P·K), (B, P·K, 3)
             checked = d_all.T
             m = self.num_pairs_rows
             far_needed = self.pairs > m
@@ -140,9 +150,9 @@ class RobotConstraints(nn.Module):
         """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check."""
         return self._pairs(qt.T)[1].T
 
-    def _pairs(self, q: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """q (B, Q) -> the body points (B, P, 3), every pair's inflated distance (B, P·K) and workspace normal
-        (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
+    def _pairs(self, q: Tensor, frames: tuple[Tensor, ...] | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        """q (B, Q) (and its frames, when known) -> the body points (B, P, 3), every pair's inflated distance (B, P·K)
+        and workspace normal (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
         obstacles' tensors are unchanged (their version counters). Not kept under torch.compile, which traces the
         arithmetic, nor where an obstacle tensor has no version counter (made under torch.inference_mode: a move in
         place would not be seen) or takes part in autograd (each backward needs its own graph)."""
@@ -154,7 +164,7 @@ class RobotConstraints(nn.Module):
             kept = self._last_pairs.get(q, state)
             if kept is not None:
                 return kept
-        rot, origin, _, _ = self.robot.frames(q)
+        rot, origin, _, _ = self.robot.frames(q) if frames is None else frames
         x = point_positions(rot, origin, self.local.to(q), self.link)
         pairs = (x, *self._pair_distances(x))
         return self._last_pairs.put(q, pairs, state) if memo else pairs

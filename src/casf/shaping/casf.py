@@ -367,9 +367,12 @@ class CASF(ConstraintHandler):
         directional mode by PullbackCASF)."""
         return _gate_t(rows.n, v, self.gate_width) if self.directional else None
 
-    def _front_t(self, xt: Tensor, vt: Tensor | None) -> tuple[ConstraintRows, RowTerms, Tensor | None, Tensor, Tensor]:
-        """Batch last: xt, vt (D, B) -> the rows (distances less the margin), their terms, v's gate, ρ (R, B), c (B)."""
-        rows = _less_margin(self.constraints.rows_t(xt), self.margin)
+    def _front_t(self, xt: Tensor, vt: Tensor | None,
+                 prepared: tuple[Tensor, ...] | None = None) -> tuple[ConstraintRows, RowTerms, Tensor | None, Tensor, Tensor]:
+        """Batch last: xt, vt (D, B) -> the rows (distances less the margin), their terms, v's gate, ρ (R, B), c (B);
+        ``prepared``: what the constraint set's ``prepare_t`` gave at xt (a robot's frames), made outside this stage."""
+        rows = self.constraints.rows_t(xt) if prepared is None else self.constraints.rows_t(xt, prepared)
+        rows = _less_margin(rows, self.margin)
         terms = self._row_terms_t(rows)
         gate = None if vt is None else self._gate(rows, vt)
         rho, c = self._gains_t(terms, gate)
@@ -385,7 +388,8 @@ class CASF(ConstraintHandler):
         a constraint would be met head-on and stop the Euler steps short (the step bound would
         shrink with its d).
         """
-        rows, terms, gate, rho, c = self._front(xt, vt)
+        prepare = getattr(self.constraints, "prepare_t", None)  # a robot's kinematics: not in the compiled stage
+        rows, terms, gate, rho, c = self._front(xt, vt, None if prepare is None else prepare(xt))
         if self.directional:
             rho, c = self._gains_t(terms, torch.maximum(gate, self._gate(rows, self._solve(vt, rows.n, rho, c))))
         return rows, terms, gate, rho, c
