@@ -93,7 +93,7 @@ class RobotConstraints(nn.Module):
         in pieces (at batch 1 a third of the compiled shaping call: the pieces' guards, not the kinematics); None
         elsewhere (the torch kernel is traced into the stage) and without workspace obstacles."""
         q = qt.T
-        return self.robot.frames(q) if self.workspace is not None and self.robot._small_cpu(q) else None
+        return self.robot.frames(q) if self.workspace is not None and self.robot.in_mujoco(q) else None
 
     def rows_t(self, qt: Tensor, frames: tuple[Tensor, ...] | None = None) -> ConstraintRows:
         """qt (Q, B) -> rows: the nearest pairs, then the joint limits (d (R, B), n (R, Q, B), rate, curvature, checked, far);

@@ -135,7 +135,7 @@ class Robot(nn.Module):
         batch on the CPU (as :meth:`frames`), else the torch kernel on the frames."""
         check_points(q, self.dof, "q")
         flat, batch = q.reshape(-1, self.dof), q.shape[:-1]
-        if self._small_cpu(flat):
+        if self.in_mujoco(flat):
             x, jac = self.mujoco_ee(flat)
         else:
             ee = torch.tensor([self.ee_index], device=q.device)
@@ -173,8 +173,9 @@ class Robot(nn.Module):
         return self._mj_data
 
     @staticmethod
-    def _small_cpu(q: Tensor) -> bool:
-        """Whether q (B, Q) takes MuJoCo's C kinematics: 1 to ``SMALL_BATCH`` configurations, CPU, no autograd."""
+    def in_mujoco(q: Tensor) -> bool:
+        """Whether :meth:`frames` and :meth:`ee_point_and_jacobian` take MuJoCo's C kinematics for q (B, Q): 1 to
+        ``SMALL_BATCH`` configurations, CPU, no autograd (else the torch kernel)."""
         return 0 < q.shape[0] <= SMALL_BATCH and q.device.type == "cpu" and not q.requires_grad
 
     def _hinge(self, like: Tensor) -> Tensor | None:
@@ -205,7 +206,7 @@ class Robot(nn.Module):
 
         MuJoCo's ``mj_kinematics`` for at most ``SMALL_BATCH`` configurations on the CPU, else the torch kernel.
         """
-        if self._small_cpu(q):
+        if self.in_mujoco(q):
             return self.mujoco_frames(q)
         return self.kinematics(q)
 
