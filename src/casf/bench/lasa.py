@@ -157,10 +157,12 @@ TUNING_GRIDS = {
 def method_params(method: str, params: dict, protocol: LasaProtocol) -> dict:
     """The parameters a method runs with under the protocol: ``params``, and for the barrier methods the protocol's
     ``restore_speed`` where it is on and its ``side`` where it is not the flow's (CASF's default)."""
-    if method not in BARRIER_METHODS:
-        return params
-    return {**params, **({"restore_speed": protocol.restore_speed} if protocol.restore_speed != 1.0 else {}),
-            **({"side": protocol.side} if protocol.side != "flow" else {})}
+    params = dict(params)
+    if method in BARRIER_METHODS and protocol.restore_speed != 1.0:
+        params["restore_speed"] = protocol.restore_speed
+    if method in BARRIER_METHODS and protocol.side != "flow":
+        params["side"] = protocol.side
+    return params
 
 
 def lasa_config(protocol: LasaProtocol | None = None, displaced: bool = False, **overrides) -> SFPConfig:

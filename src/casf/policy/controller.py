@@ -23,7 +23,7 @@ from torch import Tensor, nn
 
 from casf.checks import check_finite
 from casf.handler import ConstraintHandler, NoShaping
-from casf.integrators import MAX_SUBSTEPS, handler_euler, stepper
+from casf.integrators import MAX_SUBSTEPS, handler_euler, integrate, stepper
 from casf.policy.config import SFPConfig
 
 Velocity = Callable[[Tensor, "Tensor | float"], Tensor]  # (a (B, D), t scalar or (B,)) -> (B, D)
@@ -87,7 +87,9 @@ class FlowController(nn.Module):
 
         shaper = NoShaping() if handler is None else handler
         if handler is not None and handler.wants_plan:
-            shaper = handler.with_plan(_nominal_plan(velocity, start, step, dt, (c.pred_horizon - 1) * c.steps_per_action))
+            # the plan's unshaped path over its whole flow time, t ∈ [0, 1], (B, steps + 1, D)
+            path = integrate(velocity, start, 0.0, 1.0, (c.pred_horizon - 1) * c.steps_per_action, c.integrator)
+            shaper = handler.with_plan(torch.stack([start, *path], dim=1))
 
         def field(a: Tensor, t: float) -> Tensor:
             v = nominal(a, t)
@@ -126,14 +128,3 @@ class FlowController(nn.Module):
                 return action
         self._plan = self.stream(torch.stack(self._history, dim=1), start, handler)
         return next(self._plan)
-
-
-def _nominal_plan(velocity: Velocity, start: Tensor, step: Callable, dt: float, steps: int) -> Tensor:
-    """The plan's path without shaping, (B, steps + 1, D): the field integrated from ``start`` (B, D) over the plan's whole
-    flow time, t ∈ [0, 1] (what a handler that shapes by the plan reads, :meth:`casf.ConstraintHandler.with_plan`)."""
-    a, t, points = start, 0.0, [start]
-    for _ in range(steps):
-        a = step(velocity, a, t, dt)
-        t += dt
-        points.append(a)
-    return torch.stack(points, dim=1)

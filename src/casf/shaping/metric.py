@@ -103,12 +103,12 @@ def _stiff(rho: Tensor) -> Tensor:
 
 
 def _blocked_span(normals: Tensor, rho: Tensor, stiff: Tensor) -> tuple[Tensor, Tensor]:
-    """The rows with the stiff ones (``stiff`` (K, B) from :func:`_stiff`; more than ``EXACT`` at some state) replaced by
-    an orthonormal basis of their span, blocked: (normals (D + K, D, B), ρ (D + K, B)), the basis first (ρ = 1 on the
-    span's directions, 0 on the others)
-    and the stiff rows' own ρ set to 0. Blocking each stiff normal is blocking their span, so the solve is exact with
-    the span's basis rows on its exact route and B well conditioned — where the 1/eps rows in B had left the answer to
-    rounding (0.1 apart between batch 1 and batch 5 of the same states). Eager only."""
+    """The rows with the stiff ones (``stiff`` (K, B) from :func:`_stiff`; more than ``EXACT`` at some state) replaced
+    by an orthonormal basis of their span, blocked: (normals (D + K, D, B), ρ (D + K, B)), the basis first (ρ = 1 on
+    the span's directions, 0 on the others) and the stiff rows' own ρ set to 0. Blocking each stiff normal is blocking
+    their span, so the solve is exact with the span's basis rows on its exact route and B well conditioned — where the
+    1/eps rows in B had left the answer to rounding (0.1 apart between batch 1 and batch 5 of the same states). Eager
+    only."""
     stiff = stiff.to(rho.dtype)  # (K, B)
     span = torch.einsum("kdb,kb,keb->bde", normals, stiff, normals)  # Σ_stiff n nᵀ, (B, D, D)
     values, vectors = torch.linalg.eigh(span)  # ascending, (B, D), (B, D, D)
