@@ -9,49 +9,53 @@ The public API, re-exported here and kept stable:
   :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`;
 - robots in configuration space: :class:`Robot` (kinematics, body points, joint limits) and
   :class:`PullbackCASF` (whole-body CASF over joint velocities).
+
+``import casf`` is light: each name is imported from its module on first use (PEP 562), so the
+command line's ``--help`` and tools that only need one corner of the package do not load torch.
 """
 
-from casf.baselines import CBFQP, HardProjection
-from casf.fields import (
-    Box,
-    Capsule,
-    Cylinder,
-    DistanceField,
-    HalfSpace,
-    InsideBox,
-    Intersection,
-    JointLimits,
-    Negation,
-    NeuralSDF,
-    Polygon,
-    Sphere,
-    Union,
-)
-from casf.handler import ConstraintHandler, NoShaping
-from casf.robots import Robot
-from casf.shaping import CASF, PullbackCASF
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "CASF",
-    "CBFQP",
-    "Box",
-    "Capsule",
-    "ConstraintHandler",
-    "Cylinder",
-    "DistanceField",
-    "HalfSpace",
-    "HardProjection",
-    "InsideBox",
-    "Intersection",
-    "JointLimits",
-    "Negation",
-    "NeuralSDF",
-    "NoShaping",
-    "Polygon",
-    "PullbackCASF",
-    "Robot",
-    "Sphere",
-    "Union",
-]
+# Each public name and the module that defines it: a new public name is one line here.
+_EXPORTS = {
+    "CASF": "casf.shaping",
+    "CBFQP": "casf.baselines",
+    "Box": "casf.fields",
+    "Capsule": "casf.fields",
+    "ConstraintHandler": "casf.handler",
+    "Cylinder": "casf.fields",
+    "DistanceField": "casf.fields",
+    "HalfSpace": "casf.fields",
+    "HardProjection": "casf.baselines",
+    "InsideBox": "casf.fields",
+    "Intersection": "casf.fields",
+    "JointLimits": "casf.fields",
+    "Negation": "casf.fields",
+    "NeuralSDF": "casf.fields",
+    "NoShaping": "casf.handler",
+    "Polygon": "casf.fields",
+    "PullbackCASF": "casf.shaping",
+    "Robot": "casf.robots",
+    "Sphere": "casf.fields",
+    "Union": "casf.fields",
+}
+
+__all__ = list(_EXPORTS)
+
+
+def __getattr__(name: str):
+    """The public name ``name``, imported from its module the first time it is asked for (then cached here)."""
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'casf' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *_EXPORTS})
