@@ -197,7 +197,7 @@ def test_a_lasa_start_inside_an_obstacle_is_refused_before_training(tmp_path, ca
 def test_resume_without_a_train_state_says_it_starts_over(tmp_path, capsys):
     from argparse import Namespace
 
-    from casf.cli_arm import note_resume
+    from casf.cli.args import note_resume
 
     note_resume(Namespace(resume=True, out=str(tmp_path)))
     assert f"no train state in {tmp_path} to resume: training from step 0" in capsys.readouterr().err

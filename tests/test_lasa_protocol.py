@@ -237,7 +237,8 @@ def test_barrier_grids_vary_alpha0_at_the_rule():
 
 def test_an_ensemble_splits_one_policys_training():
     from casf.bench.lasa import ENSEMBLE_STEPS, SINGLE_POLICY_STEPS, lasa_config
-    from casf.cli import _lasa_setup, build_parser
+    from casf.cli import build_parser
+    from casf.cli.lasa import lasa_setup as _lasa_setup
 
     assert LasaProtocol().ensemble == 3 and lasa_config().steps == 700 == ENSEMBLE_STEPS // 3
     assert lasa_config(LasaProtocol(ensemble=1)).steps == SINGLE_POLICY_STEPS  # the single policy of earlier tables

@@ -1,15 +1,14 @@
-"""The arm commands of the `casf` command line: gen-demos, train arm, bench arm, run."""
+"""`casf gen-demos`, `casf train arm`, `casf bench arm`, `casf bench arm-barrier` and `casf run`: the arms, simulated and real (UR over RTDE)."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import sys
 from pathlib import Path
 
-import numpy as np
-
-from casf.checks import require_number
+from casf.cli.args import Commands, note_resume, positive
 
 ARM_ROBOTS = ("panda", "ur5e")
 # joint speed limits (rad/s) of the real arms, base to wrist
@@ -32,10 +31,11 @@ def _task(name: str) -> str:
     return name
 
 
-def cmd_gen_demos(args) -> None:
+def cmd_gen_demos(args: argparse.Namespace) -> None:
     from tqdm.auto import tqdm
 
     from casf.arm.demos import PERTURBED_NOISE, generate_demos, recipe, save_demos
+    from casf.checks import require_number
 
     robot, task = _robot(args.robot), _task(args.task)
     noise = PERTURBED_NOISE if args.noise is None else args.noise
@@ -60,13 +60,7 @@ def cmd_gen_demos(args) -> None:
           f"{demos.attempts} expert replays (posture spread {demos.posture_noise:g} rad)")
 
 
-def note_resume(args) -> None:
-    """--resume with no train state in --out trains from the start (a restartable job's first run): say so."""
-    if args.resume and not (Path(args.out) / "train_state.safetensors").is_file():
-        print(f"casf: note: no train state in {args.out} to resume: training from step 0", file=sys.stderr)
-
-
-def cmd_train_arm(args) -> None:
+def cmd_train_arm(args: argparse.Namespace) -> None:
     from casf.arm.demos import load_demos
     from casf.arm.policy import arm_config, train_arm
 
@@ -80,13 +74,14 @@ def cmd_train_arm(args) -> None:
     print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")
 
 
-def cmd_bench_arm(args) -> None:
+def cmd_bench_arm(args: argparse.Namespace) -> None:
     if args.plots or args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
     from casf.arm.policy import load_arm_policy
     from casf.arm.scenarios import SCENARIOS
     from casf.bench.arm import format_table, paired_comparisons, run_arm, save_trajectories
     from casf.bench.report import write_report
+    from casf.checks import require_number
     from casf.eval.stats import format_paired
     from casf.methods import ROBOT_METHODS
 
@@ -122,12 +117,35 @@ def cmd_bench_arm(args) -> None:
             print(f"wrote {path}")
 
 
-def cmd_run(args) -> None:
+def cmd_bench_arm_barrier(args: argparse.Namespace) -> None:
+    from casf.bench.arm_barrier import BARRIER_METHODS, run_arm_barrier
+    from casf.bench.report import write_report
+
+    methods = args.methods.split(",") if args.methods else list(BARRIER_METHODS)
+    unknown = [m for m in methods if m not in BARRIER_METHODS]
+    if unknown:
+        raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(BARRIER_METHODS)}")
+    positive(args, "rollouts", "steps", "dt")
+    rows = run_arm_barrier(args.robot, methods, rollouts=args.rollouts, steps=args.steps, dt=args.dt, seed=args.seed,
+                           progress=None if args.no_progress else (lambda line: print(line, file=sys.stderr, flush=True)))
+    print("| method | rollouts | collision rate | max penetration (mm) | min clearance (mm) | joint-limit crossings | mean h / dt |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in rows:
+        print(f"| {r['method']} | {r['rollouts']} | {r['collision_rate']:.3f} | {1000 * r['max_penetration']:.1f} | "
+              f"{1000 * r['min_clearance']:.2f} | {r['joint_limit_crossings']} | {r['mean_step_fraction']:.2f} |")
+    if args.json:
+        print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, task='arm-barrier')}")
+
+
+def cmd_run(args: argparse.Namespace) -> None:
+    import numpy as np
+
     from casf.arm.demos import start_configuration, task_origin
     from casf.arm.handlers import arm_handler
     from casf.arm.policy import load_arm_policy
     from casf.arm.sim import ArmSim
     from casf.arm.tasks import TaskProgress, sample_task
+    from casf.checks import require_number
     from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
     from casf.robots.scene import MujocoScene, load_obstacles
 
@@ -207,9 +225,8 @@ def _robot_and_task(parser, robot: str = "panda") -> None:
     parser.add_argument("--task", default="pillar", help="pillar, shelf, saw or hammer")
 
 
-def add_arm_commands(sub, bench, train) -> None:
-    """Register gen-demos, train arm, bench arm and run on the main parser's sub-command groups."""
-    gen = sub.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
+def register(commands: Commands) -> None:
+    gen = commands.top.add_parser("gen-demos", help="scripted expert demonstrations of an arm task under MuJoCo physics")
     _robot_and_task(gen)
     gen.add_argument("--count", type=int, help="successful demonstrations to keep (default: the task's recipe, "
                      "casf.arm.demos.RECIPES: 150 for the Panda shelf, 50 for the others)")
@@ -223,7 +240,7 @@ def add_arm_commands(sub, bench, train) -> None:
     gen.add_argument("--no-progress", action="store_true")
     gen.set_defaults(func=cmd_gen_demos)
 
-    arm_train = train.add_parser("arm", help="a joint-space SFP on generated demonstrations (resumable)")
+    arm_train = commands.train.add_parser("arm", help="a joint-space SFP on generated demonstrations (resumable)")
     _robot_and_task(arm_train)
     arm_train.add_argument("--demos", required=True, help="from `casf gen-demos`")
     arm_train.add_argument("--out", required=True, help="folder for policy.safetensors and train_state.safetensors")
@@ -234,9 +251,21 @@ def add_arm_commands(sub, bench, train) -> None:
     arm_train.add_argument("--resume", action="store_true")
     arm_train.add_argument("--seed", type=int)
     arm_train.add_argument("--no-progress", action="store_true")
-    arm_train.set_defaults(func=cmd_train_arm)
+    arm_train.set_defaults(func=cmd_train_arm, out_folder=True)
 
-    arm = bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
+    arm_barrier = commands.bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
+    arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
+    arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape, "
+                                               "casf-directional+escape+track and the same +slide)")
+    arm_barrier.add_argument("--rollouts", type=int, default=1000, help="random starts (those in contact are dropped)")
+    arm_barrier.add_argument("--steps", type=int, default=80)
+    arm_barrier.add_argument("--dt", type=float, default=0.02)
+    arm_barrier.add_argument("--json")
+    arm_barrier.add_argument("--seed", type=int, default=0)
+    arm_barrier.add_argument("--no-progress", action="store_true")
+    arm_barrier.set_defaults(func=cmd_bench_arm_barrier)
+
+    arm = commands.bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
     _robot_and_task(arm)
     arm.add_argument("--policy", required=True, help="from `casf train arm` (folder or .safetensors)")
     arm.add_argument("--scenario", default="body", help="free, ee, body, body-avoidable (the body placements an arm can "
@@ -255,7 +284,7 @@ def add_arm_commands(sub, bench, train) -> None:
     arm.add_argument("--no-progress", action="store_true")
     arm.set_defaults(func=cmd_bench_arm)
 
-    run = sub.add_parser("run", help="stream a policy to an arm: a real UR through ur-rtde (--host) or MuJoCo (--sim)")
+    run = commands.top.add_parser("run", help="stream a policy to an arm: a real UR through ur-rtde (--host) or MuJoCo (--sim)")
     _robot_and_task(run, robot="ur5e")
     run.add_argument("--policy", required=True)
     run.add_argument("--scene", help='JSON {"obstacles": [...], "features": [the task\'s positions as the policy observes them]}')
