@@ -227,3 +227,92 @@ def test_fit_sdf_writes_the_field_and_a_report_with_its_command(tmp_path, capsys
     assert out.is_file() and data["command"].startswith("casf fit-sdf scene:sphere") and data["seed"] == 0
     assert data["task"] == "fit-sdf" and data["source"] == "scene:sphere" and "surface_max_error" in data["rows"][0]
     assert "torch" in data["environment"]
+
+
+@pytest.fixture
+def no_heavy_work(monkeypatch):
+    """Loading a robot or the PushT data, generating, fitting, training, running a benchmark or drawing a figure
+    fails the test: a command must refuse a bad file, format or name before any of them."""
+    import casf.arm.demos
+    import casf.bench.barrier
+    import casf.bench.pusht
+    import casf.bench.sdf
+    import casf.data.pusht
+    import casf.plots.robot_figure
+    import casf.plots.shaping_figure
+    from casf.robots import Robot
+
+    def heavy(*args, **kwargs):
+        pytest.fail("the command began its work before it checked its options")
+
+    monkeypatch.setattr(Robot, "load", heavy)
+    for module, name in ((casf.data.pusht, "load_pusht"), (casf.bench.pusht, "train_pusht"), (casf.arm.demos, "generate_demos"),
+                         (casf.bench.sdf, "fit_source"), (casf.bench.barrier, "run_barrier"),
+                         (casf.plots.shaping_figure, "plot_shaping"), (casf.plots.robot_figure, "plot_robot")):
+        monkeypatch.setattr(module, name, heavy)
+
+
+def _checkpoint(folder: Path, name: str, kind: str, weights: bytes, **meta) -> Path:
+    """A checkpoint's two files: ``weights`` as the .safetensors, the JSON of ``kind`` with ``meta`` beside it."""
+    (folder / f"{name}.safetensors").write_bytes(weights)
+    (folder / f"{name}.json").write_text(json.dumps({"format": kind, "version": 1, **meta}))
+    return folder / f"{name}.safetensors"
+
+
+NO_TENSORS = (2).to_bytes(8, "little") + b"{}"  # a safetensors file holding nothing: a header and no data
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["bench", "arm", "--policy", "nope"], "arm policy not found: nope (train one with `casf train arm`)"),
+    (["bench", "arm", "--policy", "empty.safetensors"], "empty.safetensors is not a readable safetensors file (0 bytes"),
+    (["bench", "arm", "--policy", "notes.txt"], "notes.txt is not a checkpoint: a checkpoint is a .safetensors file"),
+    (["bench", "arm", "--policy", "arm/policy.safetensors", "--scenario", "none.json"],
+     "scene file none.json holds no obstacles; for episodes without any give --scenario free"),
+    (["run", "--sim", "--policy", "nope"], "arm policy not found: nope"),
+    (["bench", "pusht", "--policy", "notes.txt"], "notes.txt is not a checkpoint"),
+    (["plot", "shaping", "--out", "x.xyz"], "--out 'x.xyz': give a picture file (.avif"),
+    (["plot", "robot", "--out", "x.xyz"], "--out 'x.xyz': give a picture file"),
+    (["gen-demos", "--count", "0"], "--count must be a positive number, got 0"),
+    (["gen-demos", "--out", "d.txt"], "--out 'd.txt': give a .safetensors file, e.g. 'd.safetensors'"),
+    (["fit-sdf", "scene:sphere", "--out", "d.txt"], "--out 'd.txt': give a .safetensors file"),
+    (["bench", "lasa", "--quick", "--trajectories", "t.txt"], "--trajectories 't.txt': give a .npz file, e.g. 't.npz'"),
+    (["bench", "barrier", "--alpha", "0"], "--alpha must be a positive number, got 0.0"),
+    (["train", "pusht", "--obs", "image", "--resume", "--out", "state-run"],
+     "train_state.safetensors is the training of a state policy, not --obs image: give --obs state, or a fresh --out"),
+])
+def test_bad_files_formats_and_names_are_refused_before_any_work(argv, message, no_heavy_work, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Path("empty.safetensors").write_bytes(b"")
+    Path("empty.json").write_text(json.dumps({"format": "casf-streaming-flow-policy", "version": 1,
+                                              "notes": {"kind": "arm", "robot": "panda", "task": "pillar"}}))
+    Path("notes.txt").write_text("a policy?")
+    Path("none.json").write_text("[]")
+    for folder in ("arm", "state-run"):
+        Path(folder).mkdir()
+    _checkpoint(Path("arm"), "policy", "casf-streaming-flow-policy", NO_TENSORS,
+                notes={"kind": "arm", "robot": "panda", "task": "pillar"})
+    _checkpoint(Path("state-run"), "train_state", "casf-train-state", NO_TENSORS, notes={"task": "pusht", "obs": "state"})
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    err = capsys.readouterr().err.strip().splitlines()  # one line: no traceback, no progress bar drawn first
+    assert exit_info.value.code == 2 and len(err) == 1 and err[0].startswith("casf: error: ") and message in err[0], err
+
+
+def test_the_barrier_benchmark_refuses_no_barrier():
+    from casf.bench.barrier import run_barrier
+
+    with pytest.raises(ValueError, match=re.escape("alpha must be a finite number > 0, got 0.0")):
+        run_barrier(alpha=0.0)
+
+
+def test_no_obstacle_is_no_clearance_in_the_arm_table():
+    """The episodes without an obstacle (the unobstructed reference, --scenario free) print n/a, not MuJoCo's stand-in 1 m."""
+    from casf.bench.arm import format_table
+
+    row = {"robot": "panda", "task": "pillar", "method": "none", "collision_rate": 0.0, "max_penetration": 0.0, "min_clearance": 1.0,
+           "success_rate": 1.0, "path_length": 1.0, "deviation": 0.0, "joint_rms": 0.0, "joint_limit_violations": 0, "step_ms": 1.0}
+    free, body = format_table([{**row, "scenario": "free", "with_obstacles": False},
+                               {**row, "scenario": "body", "with_obstacles": True, "min_clearance": 0.012}]).splitlines()[2:]
+    assert "| n/a | n/a |" in free and "1000.0" not in free
+    assert "| 0.0 | 12.0 |" in body
+

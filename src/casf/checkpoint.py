@@ -16,19 +16,12 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-FORMAT_VERSION = 1
-
-
-def _paths(path: str | Path) -> tuple[Path, Path]:
-    path = Path(path)
-    if path.suffix != ".safetensors":
-        path = path.with_name(path.name + ".safetensors")
-    return path, path.with_suffix(".json")
+from casf.checkpoint_meta import FORMAT_VERSION, checkpoint_paths, read_meta
 
 
 def save_checkpoint(path: str | Path, tensors: dict[str, Tensor], meta: dict, kind: str) -> Path:
     """Write tensors and metadata; returns the .safetensors path."""
-    weights, sidecar = _paths(path)
+    weights, sidecar = checkpoint_paths(path)
     weights.parent.mkdir(parents=True, exist_ok=True)
     save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(weights))
     sidecar.write_text(json.dumps({"format": kind, "version": FORMAT_VERSION, **meta}, indent=2))
@@ -37,23 +30,8 @@ def save_checkpoint(path: str | Path, tensors: dict[str, Tensor], meta: dict, ki
 
 def load_checkpoint(path: str | Path, kind: str) -> tuple[dict[str, Tensor], dict]:
     """(tensors, metadata) of a checkpoint written by :func:`save_checkpoint` with this ``kind``."""
-    weights, sidecar = _paths(path)
-    if Path(path).suffix == ".json":
-        raise ValueError(f"{path} is a checkpoint's metadata: give its weights, {Path(path).with_suffix('.safetensors')}")
-    for p in (weights, sidecar):
-        if p.is_dir():
-            raise ValueError(f"checkpoint file {p} is a directory")
-        if not p.is_file():
-            raise ValueError(f"checkpoint file {p} does not exist")
-    try:
-        meta = json.loads(sidecar.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{sidecar} is not valid JSON: {err}") from err
-    if not isinstance(meta, dict) or meta.get("format") != kind:
-        found = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
-        raise ValueError(f"{sidecar} is not a {kind!r} checkpoint (format {found!r})")
-    if meta.get("version") != FORMAT_VERSION:
-        raise ValueError(f"{sidecar} has format version {meta.get('version')!r}; this casf reads version {FORMAT_VERSION}")
+    meta = read_meta(path, kind)
+    weights, _ = checkpoint_paths(path)
     try:
         tensors = load_file(str(weights))
     except (SafetensorError, OSError, ValueError) as err:

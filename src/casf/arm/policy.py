@@ -15,7 +15,7 @@ import torch
 from casf.arm.demos import ArmDemos, recipe
 from casf.data import make_windows
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
-from casf.policy.io import read_notes
+from casf.policy.io import policy_path, read_notes
 
 JOINT_SPAN = 0.5  # rad: the smallest range a joint is normalised over
 # One Euler step per streamed action, as the SFP reference's real-robot branch streams: every step is a
@@ -76,19 +76,22 @@ def train_arm(demos: ArmDemos, out: str | Path, config: SFPConfig, *, resume: bo
     return result.policy
 
 
-def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPolicy:
-    """A trained arm policy (``policy.safetensors`` or its folder), checked to be for ``robot`` and ``task``,
-    integrated in real time: :data:`REALTIME_STEPS_PER_ACTION` Euler step per action and at most
-    :data:`REALTIME_SUBSTEPS` barrier sub-steps per Euler step (whatever the checkpoint's config says)."""
-    path = Path(path)
-    path = path / "policy.safetensors" if path.is_dir() else path
-    if not path.is_file():
-        raise FileNotFoundError(f"arm policy not found: {path} (train one with `casf train arm`)")
+def arm_policy_path(path: str | Path, robot: str, task: str) -> Path:
+    """The arm policy file ``path`` names (``policy.safetensors`` or its folder), checked to be for ``robot`` and
+    ``task`` without loading its weights (a command checks it before it loads the robot)."""
+    path = policy_path(path, "arm policy", "casf train arm")
     notes = read_notes(path)
     if notes.get("kind") != "arm" or notes.get("robot") != robot or notes.get("task") != task:
         raise ValueError(f"{path} is a policy for robot {notes.get('robot')!r}, task {notes.get('task')!r}; "
                          f"wanted robot {robot!r}, task {task!r}")
-    policy = load_policy(path)
+    return path
+
+
+def load_arm_policy(path: str | Path, robot: str, task: str) -> StreamingFlowPolicy:
+    """A trained arm policy (:func:`arm_policy_path`) integrated in real time: :data:`REALTIME_STEPS_PER_ACTION`
+    Euler step per action and at most :data:`REALTIME_SUBSTEPS` barrier sub-steps per Euler step (whatever the
+    checkpoint's config says)."""
+    policy = load_policy(arm_policy_path(path, robot, task))
     policy.config = dataclasses.replace(policy.config, steps_per_action=REALTIME_STEPS_PER_ACTION, integrator="euler")
     policy.max_substeps = REALTIME_SUBSTEPS
     return policy

@@ -173,7 +173,8 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
     policy = policy.float().eval()  # the network in float32; the integration and shaping in float64 (the commands' dtype)
     reference = run_method(robot, task, policy, "none", seeds, [[] for _ in seeds], steps, progress=progress)
     free = summarise([episode_metrics(r, r, [], robot, dt) for r in reference], seeds, avoidable)
-    rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0}]
+    rows = [{"robot": robot.name, "task": task, "scenario": "free (reference)", "method": "none", **free, "margin": 0.0,
+             "with_obstacles": False}]
     log(f"unobstructed reference: success {free['success_rate']:.2f} over {len(seeds)} episodes" + _avoidable_note(free))
     results = {}
     for method in methods:
@@ -183,12 +184,19 @@ def run_arm(robot: Robot, task: str, scenario: str, policy: StreamingFlowPolicy,
         row = {"robot": robot.name, "task": task, "scenario": scenario, "method": method, **summarise(per_episode, seeds, avoidable),
                "margin": margin if method != "none" else 0.0,
                "params": method_params(robot.name, task, method, track), "seconds": time.perf_counter() - began,
-               "substep_budget_ms": None if policy.substep_budget is None else 1000.0 * policy.substep_budget}
+               "substep_budget_ms": None if policy.substep_budget is None else 1000.0 * policy.substep_budget,
+               "with_obstacles": any(obstacles)}
         rows.append(row)
         log(f"{method:>17}: collisions {row['collision_rate']:.2f}, success {row['success_rate']:.2f}, "
-            f"min clearance {1000 * row['min_clearance']:.1f} mm, deviation {row['deviation']:.3f} m, "
+            f"min clearance {_mm(row, 'min_clearance')} mm, deviation {row['deviation']:.3f} m, "
             f"step {row['step_ms']:.1f} ms (worst {row['step_ms_max']:.0f} ms; {row['seconds']:.0f} s)" + _avoidable_note(row))
     return rows, ArmEpisodes(seeds, obstacles, results, reference)
+
+
+def _mm(row: dict, key: str) -> str:
+    """A row's clearance or penetration in mm, or "n/a" where its episodes had no obstacle (MuJoCo's clearance is then
+    a stand-in 1 m, not a distance to anything)."""
+    return f"{1000 * row[key]:.1f}" if row.get("with_obstacles", True) else "n/a"
 
 
 def _avoidable_note(row: dict) -> str:
@@ -221,7 +229,7 @@ def format_table(rows: list[dict]) -> str:
             rate = r.get("success_rate_avoidable")
             avoid = f" {rate:.2f} ({sum(r['per_episode']['avoidable'])}) |" if rate is not None else " – |"
         lines.append(f"| {r['robot']} | {r['task']} | {r['scenario']} | {r['method']} | {r['collision_rate']:.2f} | "
-                     f"{1000 * r['max_penetration']:.1f} | {1000 * r['min_clearance']:.1f} | {r['success_rate']:.2f} |{avoid} "
+                     f"{_mm(r, 'max_penetration')} | {_mm(r, 'min_clearance')} | {r['success_rate']:.2f} |{avoid} "
                      f"{r['path_length']:.2f} | {r['deviation']:.3f} | {r['joint_rms']:.3f} | {r['joint_limit_violations']} | "
                      f"{r['step_ms']:.1f} |")
     return "\n".join(lines)

@@ -19,7 +19,7 @@ from matplotlib.path import Path as PolygonPath
 from torch import Tensor
 
 from casf.bench.sdf_scenes import u_shape
-from casf.checks import require_count
+from casf.checks import require_count, require_number
 from casf.fields import DistanceField, HalfSpace, InsideBox, Negation, Sphere
 from casf.shaping import CASF
 
@@ -183,6 +183,7 @@ def run_barrier(*, scenes: list[str] | None = None, rollouts: int = 1000, speeds
                 progress: Callable[[str], None] | None = None) -> list[dict]:
     """One row per (scene, mode, speed, margin): the :func:`push_rollouts` figures and the settings."""
     rollouts, steps = require_count(rollouts, "rollouts"), require_count(steps, "steps")
+    alpha = require_number(alpha, "alpha", positive=True)  # the barrier's α0; 0 would shape nothing
     table = barrier_scenes()
     names = list(table) if scenes is None else scenes
     unknown = [n for n in names if n not in table]

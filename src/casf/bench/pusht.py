@@ -44,6 +44,7 @@ from casf.fields import Union
 from casf.handler import ConstraintHandler
 from casf.methods import BARRIER_METHODS, make_handler
 from casf.policy import SFPConfig, StreamingFlowPolicy, load_policy, train_policy
+from casf.policy.io import policy_path
 
 OBSERVATIONS = ("state", "image")
 IMAGE_FEATURES = 2 + 3 * 96 * 96  # per step: agent x, y, then the 96 × 96 × 3 frame (0–255)
@@ -390,10 +391,7 @@ def format_table(rows: list[dict]) -> str:
 
 def load_pusht_policy(path: str | Path) -> StreamingFlowPolicy:
     """A trained PushT policy (``policy.safetensors`` or the folder holding it), checked to be one."""
-    path = Path(path)
-    path = path / "policy.safetensors" if path.is_dir() else path
-    if not path.is_file():
-        raise FileNotFoundError(f"PushT policy not found: {path} (train one with `casf train pusht`)")
+    path = policy_path(path, "PushT policy", "casf train pusht")
     policy = load_policy(path)
     if policy.config.obs_dim not in (STATE_FEATURES, RAW_STATE, IMAGE_FEATURES) or policy.config.action_dim != 2:
         raise ValueError(f"{path} is not a PushT policy (obs_dim {policy.config.obs_dim}, action_dim {policy.config.action_dim})")

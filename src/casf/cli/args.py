@@ -83,6 +83,8 @@ def check_common_options(args: argparse.Namespace) -> None:
             raise ValueError(f"--{name} {value!r} lies under {str(above)!r}, which is a file")
     if getattr(args, "plot", None):
         picture(args.plot, "--plot")
+    if getattr(args, "trajectories", None):
+        suffixed(args.trajectories, ".npz", "--trajectories")
 
 
 def picture(path: str | Path, option: str) -> None:
@@ -92,3 +94,10 @@ def picture(path: str | Path, option: str) -> None:
     formats = Figure().canvas.get_supported_filetypes()
     if Path(path).suffix.lstrip(".").lower() not in formats:
         raise ValueError(f"{option} {str(path)!r}: give a picture file ({', '.join('.' + f for f in sorted(formats))})")
+
+
+def suffixed(path: str | Path, suffix: str, option: str) -> None:
+    """An output file whose writer appends ``suffix`` when it is missing must have no other suffix: ``d.txt`` would be
+    written as ``d.txt.safetensors``."""
+    if Path(path).suffix not in ("", suffix):
+        raise ValueError(f"{option} {str(path)!r}: give a {suffix} file, e.g. {str(Path(path).with_suffix(suffix))!r}")

@@ -8,19 +8,24 @@ import os
 import sys
 from pathlib import Path
 
-from casf.cli.args import Commands, note_resume, positive
+from casf.cli.args import Commands, note_resume, positive, suffixed
 
 ARM_ROBOTS = ("panda", "ur5e")
 # joint speed limits (rad/s) of the real arms, base to wrist
 VELOCITY_LIMITS = {"panda": (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61), "ur5e": (3.1416,) * 6}
 
 
-def _robot(name: str):
-    from casf.robots import Robot
-
+def _robot_name(name: str) -> str:
     if name not in ARM_ROBOTS:
         raise ValueError(f"unknown robot {name!r}; the arm tasks have {', '.join(ARM_ROBOTS)}")
-    return Robot.load(name)
+    return name
+
+
+def _robot(name: str):
+    """The robot, loaded (seconds to a minute: every check of the command's options comes first)."""
+    from casf.robots import Robot
+
+    return Robot.load(_robot_name(name))
 
 
 def _task(name: str) -> str:
@@ -37,14 +42,18 @@ def cmd_gen_demos(args: argparse.Namespace) -> None:
     from casf.arm.demos import PERTURBED_NOISE, generate_demos, recipe, save_demos
     from casf.checks import require_number
 
-    robot, task = _robot(args.robot), _task(args.task)
+    task = _task(args.task)
     noise = PERTURBED_NOISE if args.noise is None else args.noise
-    count = recipe(robot.name, task).count if args.count is None else args.count
+    count = recipe(_robot_name(args.robot), task).count if args.count is None else args.count
+    positive(args, "count")
     if args.perturbed < 0:
         raise ValueError(f"--perturbed must be >= 0, got {args.perturbed}")
     require_number(noise, "--noise", positive=True)
     if args.posture_noise is not None:
         require_number(args.posture_noise, "--posture-noise")
+    out = args.out or f"{args.robot}_{task}.safetensors"
+    suffixed(out, ".safetensors", "--out")
+    robot = _robot(args.robot)
     bar = tqdm(total=count + args.perturbed, desc=f"demos {args.robot}/{task}", disable=args.no_progress)
 
     def progress(kept: int, attempts: int) -> None:
@@ -55,7 +64,6 @@ def cmd_gen_demos(args: argparse.Namespace) -> None:
     demos = generate_demos(robot, task, count, seed=args.seed, progress=progress, perturbed=args.perturbed, noise=noise,
                            posture_noise=args.posture_noise)
     bar.close()
-    out = args.out or f"{args.robot}_{task}.safetensors"
     print(f"wrote {save_demos(demos, out)}: {len(demos.seeds)} demonstrations ({demos.perturbed} perturbed) kept of "
           f"{demos.attempts} expert replays (posture spread {demos.posture_noise:g} rad)")
 
@@ -77,30 +85,37 @@ def cmd_train_arm(args: argparse.Namespace) -> None:
 def cmd_bench_arm(args: argparse.Namespace) -> None:
     if args.plots or args.video:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; must precede mujoco's import
-    from casf.arm.policy import load_arm_policy
+    from casf.arm.policy import arm_policy_path, load_arm_policy
     from casf.arm.scenarios import SCENARIOS
     from casf.bench.arm import format_table, paired_comparisons, run_arm, save_trajectories
     from casf.bench.report import write_report
     from casf.checks import require_number
     from casf.eval.stats import format_paired
     from casf.methods import ROBOT_METHODS
+    from casf.robots.scene import load_obstacles
 
-    robot, task = _robot(args.robot), _task(args.task)
-    if args.scenario not in SCENARIOS and not Path(args.scenario).is_file():
-        raise ValueError(f"unknown scenario {args.scenario!r}: {', '.join(SCENARIOS)}, or a scene JSON file")
+    _robot_name(args.robot)
+    task = _task(args.task)
+    if args.scenario not in SCENARIOS:
+        if not Path(args.scenario).is_file():
+            raise ValueError(f"unknown scenario {args.scenario!r}: {', '.join(SCENARIOS)}, or a scene JSON file")
+        if not load_obstacles(args.scenario):
+            raise ValueError(f"scene file {args.scenario} holds no obstacles; for episodes without any give --scenario free")
     if args.episodes < 1 or args.max_seeds < args.episodes:
         raise ValueError(f"need 1 <= --episodes <= --max-seeds, got {args.episodes} and {args.max_seeds}")
     methods = args.methods.split(",") if args.methods else list(ROBOT_METHODS)
     unknown = [m for m in methods if m not in ROBOT_METHODS]
     if unknown:
         raise ValueError(f"unknown method {unknown[0]!r}; choose from {', '.join(ROBOT_METHODS)}")
-    budget = _budget(args.budget_ms)
+    budget, track = _budget(args.budget_ms), _track(args.track)
     require_number(args.margin, "--margin")
+    arm_policy_path(args.policy, args.robot, task)  # its files and what it was trained for, before the robot loads
+    robot = _robot(args.robot)
     policy = load_arm_policy(args.policy, args.robot, task)
     policy.substep_budget = budget
     rows, runs = run_arm(robot, task, args.scenario, policy, args.episodes, methods, margin=args.margin,
                          log=lambda line: print(line, file=sys.stderr, flush=True), progress=not args.no_progress,
-                         track=_track(args.track), max_seeds=args.max_seeds)
+                         track=track, max_seeds=args.max_seeds)
     print(format_table(rows))
     paired = paired_comparisons(rows)
     if paired:
@@ -142,20 +157,20 @@ def cmd_run(args: argparse.Namespace) -> None:
 
     from casf.arm.demos import start_configuration, task_origin
     from casf.arm.handlers import arm_handler
-    from casf.arm.policy import load_arm_policy
+    from casf.arm.policy import arm_policy_path, load_arm_policy
     from casf.arm.sim import ArmSim
     from casf.arm.tasks import TaskProgress, sample_task
     from casf.checks import require_number
     from casf.deploy import ServoSettings, SimRTDE, StreamingController, connect_ur
     from casf.robots.scene import MujocoScene, load_obstacles
 
-    robot, task = _robot(args.robot), _task(args.task)
+    name, task = _robot_name(args.robot), _task(args.task)
     if bool(args.host) == bool(args.sim):
         raise ValueError("give exactly one of --host IP (a real arm) and --sim (MuJoCo behind the same interface)")
-    if args.host and robot.name != "ur5e":
-        raise ValueError(f"--host drives a Universal Robots arm over RTDE: --robot ur5e, got {robot.name!r} (use --sim for it)")
+    if args.host and name != "ur5e":
+        raise ValueError(f"--host drives a Universal Robots arm over RTDE: --robot ur5e, got {name!r} (use --sim for it)")
     require_number(args.margin, "--margin")
-    budget = _budget(args.budget_ms)
+    budget, track = _budget(args.budget_ms), _track(args.track)
     try:
         scene = json.loads(Path(args.scene).read_text()) if args.scene else {"obstacles": []}
     except (OSError, json.JSONDecodeError) as err:
@@ -163,19 +178,21 @@ def cmd_run(args: argparse.Namespace) -> None:
     if args.scene and not isinstance(scene, dict):
         raise ValueError(f"{args.scene}: a scene is {{\"obstacles\": [...], \"features\": [...]}}")
     obstacles = load_obstacles(scene) if scene.get("obstacles") else []
-    progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     features = scene.get("features")
     if features is not None and not (isinstance(features, list)
                                      and all(isinstance(f, (int, float)) and not isinstance(f, bool) for f in features)):
         raise ValueError(f"{args.scene}: \"features\" must be a list of numbers, got {features!r}")
+    arm_policy_path(args.policy, name, task)  # after the cheap checks of the scene, before the robot loads
+    robot = _robot(name)
+    progress = TaskProgress(sample_task(task, task_origin(robot), args.seed))
     observe_features = (lambda: list(features)) if features is not None else progress.features
-    policy = load_arm_policy(args.policy, args.robot, task).double()  # after the cheap checks of the scene
+    policy = load_arm_policy(args.policy, name, task).double()
     wanted = policy.config.obs_dim - robot.dof
     if len(observe_features()) != wanted:  # before any arm is connected
         raise ValueError(f"{args.scene or 'the task'}: the policy observes {wanted} task features after the joints, "
                          f"the scene gives {len(observe_features())}")
     policy.substep_budget = budget
-    handler = arm_handler(args.method, obstacles, robot, task, args.margin, _track(args.track))
+    handler = arm_handler(args.method, obstacles, robot, task, args.margin, track)
     dt = 0.05  # the policies' control period
     if args.sim:
         sim = ArmSim(robot, obstacles, visuals=progress.instance.geoms, dt=dt)
@@ -189,15 +206,15 @@ def cmd_run(args: argparse.Namespace) -> None:
             control.stopScript()
             raise ValueError(f"the arm starts inside an obstacle of the scene (MuJoCo: {1000 * start:.1f} mm at the measured "
                              "joints); not starting — move it clear or fix the scene")
-    settings = ServoSettings(rate_hz=1.0 / dt, max_steps=args.steps, velocity_limits=VELOCITY_LIMITS[args.robot])
+    settings = ServoSettings(rate_hz=1.0 / dt, max_steps=args.steps, velocity_limits=VELOCITY_LIMITS[name])
 
     def observe(q):
         return np.concatenate([q, observe_features()])
 
     result = StreamingController(policy, handler, control, receive, observe, settings).run()
     print(f"{result.reason.value}: {result.message}")
-    if args.sim:
-        print(f"MuJoCo clearance at the end: {1000 * sim.clearance():.1f} mm")
+    if args.sim:  # (no obstacle: no clearance to give)
+        print(f"MuJoCo clearance at the end: {f'{1000 * sim.clearance():.1f} mm' if obstacles else 'n/a (no obstacles)'}")
     if result.reason.value != "finished":
         sys.exit(1)
 

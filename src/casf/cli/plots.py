@@ -4,19 +4,21 @@ from __future__ import annotations
 
 import argparse
 
-from casf.cli.args import Commands
+from casf.cli.args import Commands, picture
 
 
 def cmd_plot_shaping(args: argparse.Namespace) -> None:
-    from casf.plots.shaping_figure import plot_shaping
-
+    picture(args.out, "--out")
     if args.resolution < 2:
         raise ValueError(f"--resolution must be >= 2 grid points per axis, got {args.resolution}")
+    from casf.plots.shaping_figure import plot_shaping  # (after the checks: it imports torch)
+
     print(f"wrote {plot_shaping(args.out, resolution=args.resolution)}")
 
 
 def cmd_plot_robot(args: argparse.Namespace) -> None:
-    from casf.plots.robot_figure import plot_robot
+    picture(args.out, "--out")
+    from casf.plots.robot_figure import plot_robot  # (after the check: it imports torch and MuJoCo)
 
     print(f"wrote {plot_robot(args.robot, args.out)}")
 

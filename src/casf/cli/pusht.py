@@ -27,9 +27,25 @@ def cmd_train_pusht(args: argparse.Namespace) -> None:
     overrides = {k: v for k, v in (("steps", args.steps), ("hidden", args.hidden), ("seed", args.seed)) if v is not None}
     config = pusht_config(args.obs, **overrides)
     note_resume(args)
+    _check_resumed_observation(args)
     policy = train_pusht(pusht_data(args), args.out, config, resume=args.resume, progress=not args.no_progress,
                          time_budget=args.time_budget)
     print(f"wrote {Path(args.out) / 'policy.safetensors'} ({policy.config.steps} steps configured)")
+
+
+def _check_resumed_observation(args: argparse.Namespace) -> None:
+    """--resume continues the training in --out: it must be of a policy that observes --obs (checked in the train
+    state's metadata, before the demonstrations load)."""
+    from casf.checkpoint_meta import read_meta
+    from casf.policy.train import TRAIN_STATE_KIND
+
+    state = Path(args.out) / "train_state.safetensors"
+    if not (args.resume and state.is_file()):
+        return
+    trained = read_meta(state, TRAIN_STATE_KIND).get("notes", {}).get("obs")
+    if trained not in (None, args.obs):
+        raise ValueError(f"{state} is the training of a {trained} policy, not --obs {args.obs}: "
+                         f"give --obs {trained}, or a fresh --out")
 
 
 def cmd_bench_pusht(args: argparse.Namespace) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from casf.cli.args import Commands, positive
+from casf.cli.args import Commands, positive, suffixed
 
 MIN_SDF_SAMPLES = 100  # fit-sdf / bench sdf --samples: fewer leave too few surface points to fit or check
 
@@ -39,6 +39,7 @@ def cmd_fit_sdf(args: argparse.Namespace) -> None:
     from casf.bench.sdf import fit_source
     from casf.plots.sdf_figure import plot_sdf
 
+    suffixed(args.out, ".safetensors", "--out")
     field, metrics, mesh, exact, data = fit_source(args.source, sdf_config(args), args.samples, not args.no_progress)
     print(f"wrote {field.save(args.out, notes=metrics)}")
     print(json.dumps(metrics, indent=2))

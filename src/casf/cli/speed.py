@@ -62,7 +62,7 @@ def cmd_bench_barrier(args: argparse.Namespace) -> None:
     from casf.bench.report import write_report
 
     scenes = args.scenes.split(",") if args.scenes else None
-    positive(args, "rollouts", "steps", "cap")
+    positive(args, "rollouts", "steps", "cap", "alpha", "kappa")  # α0 = 0: no barrier to test
     rows = run_barrier(scenes=scenes, rollouts=args.rollouts, steps=args.steps, cap=args.cap, speeds=floats(args.speeds, "--speeds"),
                        alpha=args.alpha, kappa=args.kappa, seed=args.seed,
                        progress=None if args.no_progress else (lambda row: print(row, file=sys.stderr, flush=True)))

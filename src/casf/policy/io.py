@@ -7,6 +7,7 @@ from pathlib import Path
 import torch
 
 from casf.checkpoint import load_checkpoint, load_state_into, save_checkpoint
+from casf.checkpoint_meta import read_meta
 from casf.policy.config import SFPConfig
 from casf.policy.sfp import StreamingFlowPolicy
 
@@ -55,8 +56,19 @@ def load_policy(path: str | Path, map_location: str | torch.device = "cpu") -> S
     return policy.to(map_location).eval()
 
 
+def policy_path(path: str | Path, what: str, command: str) -> Path:
+    """The policy file ``path`` names (``policy.safetensors`` or the folder holding it), its files checked without
+    loading its weights; ``what`` and ``command`` name the kind of policy and the command that trains one."""
+    path = Path(path)
+    path = path / "policy.safetensors" if path.is_dir() else path
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path} (train one with `{command}`)")
+    read_meta(path, KIND)
+    return path
+
+
 def read_notes(path: str | Path) -> dict:
     """The notes a policy was saved with (what it was trained for), without loading its weights."""
-    _, meta = load_checkpoint(path, KIND)
+    meta = read_meta(path, KIND)
     notes = meta.get("notes", {})
     return notes if isinstance(notes, dict) else {}
