@@ -316,3 +316,16 @@ def test_no_obstacle_is_no_clearance_in_the_arm_table():
     assert "| n/a | n/a |" in free and "1000.0" not in free
     assert "| 0.0 | 12.0 |" in body
 
+
+def test_bench_speed_pins_one_torch_thread_and_says_so(tmp_path, capsys):
+    import torch
+
+    torch.set_num_threads(2)
+    try:
+        main(["bench", "speed", "--dims", "2", "--constraints", "1", "--batches", "1", "--min-time", "0.001", "--robots", "",
+              "--json", str(tmp_path / "s.json")])
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(1)
+    assert "torch threads: 1\n" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["environment"]["torch_threads"] == 1

@@ -20,8 +20,9 @@ def cmd_bench_speed(args: argparse.Namespace) -> None:
     positive(args, "min_time")
     if args.threads < 0 or args.obstacles < 0:
         raise ValueError(f"--threads and --obstacles must be >= 0, got {args.threads} and {args.obstacles}")
-    if args.threads:
+    if args.threads:  # one by default: with more on a busy machine tiny LAPACK calls can stall 100x
         torch.set_num_threads(args.threads)
+    print(f"torch threads: {torch.get_num_threads()}" + ("" if args.threads else " (torch's default: --threads 0)"), flush=True)
     try:
         device = torch.device(args.device)
     except RuntimeError as err:
@@ -83,7 +84,9 @@ def register(commands: Commands) -> None:
     speed.add_argument("--batches", default="1,64,1024,16384")
     speed.add_argument("--compile", action="store_true", help="also time CASF-barrier through torch.compile")
     speed.add_argument("--min-time", type=float, default=0.3, help="seconds of repeats per configuration")
-    speed.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    speed.add_argument("--threads", type=int, default=1,
+                       help="torch threads (default 1: reproducible rows on a shared machine; 0: torch's default); the "
+                            "output and the JSON's environment say how many ran")
     speed.add_argument("--robots", default="panda", help="arm rows for these robots ('' for none): Panda, 105 points, joint limits")
     speed.add_argument("--obstacles", type=int, default=8, help="workspace obstacles in the arm rows")
     speed.add_argument("--arm-batches", default="1,64,1024")
