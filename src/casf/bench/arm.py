@@ -26,7 +26,7 @@ from casf.arm.episode import EpisodeResult, run_episode
 from casf.arm.handlers import arm_handler, method_params
 from casf.arm.scenarios import place_obstacles
 from casf.arm.tasks import expert_path, sample_task
-from casf.bench.lasa import clearance_function
+from casf.bench.lasa_metrics import clearance_function
 from casf.bench.report import npz_path
 from casf.eval import stats
 from casf.eval.metrics import masked_frechet

@@ -24,16 +24,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from casf.bench.lasa import (
-    METHOD_PARAMS,
-    LasaProtocol,
-    default_obstacles,
-    method_params,
-    obstacle_fields,
-    perturbed_starts,
-    protocol_rollouts,
-    shape_policy,
-)
+from casf.bench.lasa import protocol_rollouts
+from casf.bench.lasa_policies import shape_policy
+from casf.bench.lasa_protocol import METHOD_PARAMS, LasaProtocol, default_obstacles, method_params, obstacle_fields, perturbed_starts
 from casf.data.lasa import LasaShape, load_lasa
 from casf.eval.geometry import exact_clearance
 from casf.eval.metrics import masked_frechet, max_penetration_depth

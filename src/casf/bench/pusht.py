@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from casf.bench.lasa import FLOAT32_MARGIN
+from casf.bench.lasa_protocol import FLOAT32_MARGIN
 from casf.data import make_windows
 from casf.data.pusht import PushTData, load_pusht
 from casf.envs.pusht import TABLE_SIZE, PushTObstacleEnv, Scenario, pixel_fields

@@ -1,4 +1,4 @@
-"""`casf gen-demos`, `casf train arm`, `casf bench arm`, `casf bench arm-barrier` and `casf run`: the arms, simulated and real (UR over RTDE)."""
+"""`casf gen-demos`, `train arm`, `bench arm`, `bench arm-barrier` and `run`: the arms, simulated and real (a UR over RTDE)."""
 
 from __future__ import annotations
 
@@ -270,7 +270,8 @@ def register(commands: Commands) -> None:
     arm_train.add_argument("--no-progress", action="store_true")
     arm_train.set_defaults(func=cmd_train_arm, out_folder=True)
 
-    arm_barrier = commands.bench.add_parser("arm-barrier", help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
+    arm_barrier = commands.bench.add_parser("arm-barrier",
+                                            help="joint-space handlers under a persistent push into the elbow, judged by MuJoCo")
     arm_barrier.add_argument("--robot", default="panda", help="panda, ur5e, or an MJCF / URDF file")
     arm_barrier.add_argument("--methods", help="comma-separated (default: all joint-space methods, casf-barrier+escape, "
                                                "casf-directional+escape+track and the same +slide)")
@@ -282,7 +283,8 @@ def register(commands: Commands) -> None:
     arm_barrier.add_argument("--no-progress", action="store_true")
     arm_barrier.set_defaults(func=cmd_bench_arm_barrier)
 
-    arm = commands.bench.add_parser("arm", help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
+    arm = commands.bench.add_parser("arm",
+                                    help="whole-body constraint handling under MuJoCo physics: every method, obstacles across the arm")
     _robot_and_task(arm)
     arm.add_argument("--policy", required=True, help="from `casf train arm` (folder or .safetensors)")
     arm.add_argument("--scenario", default="body", help="free, ee, body, body-avoidable (the body placements an arm can "

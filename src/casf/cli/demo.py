@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from casf.cli.args import Commands
-from casf.cli.lasa import add_lasa_arguments, lasa_setup, write_lasa_outputs
+from casf.cli.lasa import add_lasa_arguments, lasa_setup, shape_figures, write_lasa_outputs
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -18,7 +18,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     args.json, args.trajectories = str(out / "lasa_sshape.json"), str(out / "lasa_sshape_trajectories.npz")
     protocol, config, cache = lasa_setup(args)
     print(f"wrote {plot_shaping(out / 'shaping.png')}")
-    runs = run_lasa(["Sshape"], METHODS, protocol, config, cache, plots=out, progress=not args.no_progress)
+    runs = run_lasa(["Sshape"], METHODS, protocol, config, cache, figure=shape_figures(out), progress=not args.no_progress)
     write_lasa_outputs(args, runs, protocol, config)
 
 

@@ -1,4 +1,4 @@
-"""`casf bench lasa` and `casf bench lasa-sweep`: LASA with obstacles, and the sweep that chooses each method's rule; the LASA options the demo shares."""
+"""`casf bench lasa` and `casf bench lasa-sweep`: LASA with obstacles and the sweep that chooses the rule; the options the demo shares."""
 
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def add_lasa_arguments(parser: argparse.ArgumentParser) -> None:
 
 def lasa_setup(args: argparse.Namespace):
     """(protocol, config, cache) from the common LASA arguments."""
-    from casf.bench.lasa import LasaProtocol, lasa_config
+    from casf.bench.lasa_protocol import LasaProtocol, lasa_config
 
     overrides = {"seed": args.seed}
     if args.quick:
@@ -108,6 +108,15 @@ def write_lasa_outputs(args: argparse.Namespace, runs, protocol, config) -> None
         print(f"wrote {plot_lasa_grid(runs, Path(args.plots) / 'lasa_grid_casf-barrier.png')}")
 
 
+def shape_figures(folder: str | Path | None):
+    """What draws each shape's figure into ``folder`` (None: no figures)."""
+    if folder is None:
+        return None
+    from casf.plots.lasa_figure import plot_lasa_shape
+
+    return lambda run: plot_lasa_shape(run, Path(folder) / f"lasa_{run.shape.name}.png")
+
+
 def lasa_shapes(text: str | None, default: list[str]) -> list[str]:
     """Shapes from "a,b", "all" (the 30) or the default; unknown names are a user error."""
     from casf.data.lasa import SHAPES
@@ -132,7 +141,7 @@ def cmd_bench_lasa(args: argparse.Namespace) -> None:
     shapes = lasa_shapes(args.shapes, ["Sshape"] if args.quick else list(PAPER_SHAPES))
     scenario = load_scenario(args.scenario) if args.scenario else None
     runs = run_lasa(shapes, parse_methods(args.methods), protocol, config, cache, scenario, args.leave_one_out,
-                    Path(args.plots) if args.plots else None, progress=not args.no_progress)
+                    shape_figures(args.plots), progress=not args.no_progress)
     write_lasa_outputs(args, runs, protocol, config)
 
 

@@ -1,4 +1,4 @@
-"""`casf bench speed` and `casf bench barrier`: the handlers on their own, their time per call and the barrier's guarantee per Euler step."""
+"""`casf bench speed` and `casf bench barrier`: the handlers on their own, time per call and the barrier's guarantee per Euler step."""
 
 from __future__ import annotations
 

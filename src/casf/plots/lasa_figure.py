@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
 
+from casf.bench.lasa_observe import observe  # noqa: E402
 from casf.fields import FieldStack  # noqa: E402
 from casf.fields.spec import field_from_spec  # noqa: E402
 from casf.methods import make_handler  # noqa: E402
@@ -22,14 +23,12 @@ from casf.policy import FlowController  # noqa: E402
 def policy_field(policy: FlowController, demos: list[Tensor], dt: float, observation: str = "position-velocity",
                  start: Tensor | None = None):
     """x -> v(x, t = 0 | h(x)) in physical units (a policy or an ensemble), h(x) = two copies of the observation
-    (:func:`casf.bench.lasa.observe`) at x with ẋ_demo(x), the velocity of the nearest demo sample (and the start
+    (:func:`casf.bench.lasa_observe.observe`) at x with ẋ_demo(x), the velocity of the nearest demo sample (and the start
     x₀ = ``start`` (2,), when observed).
 
     The policy's velocity depends on the history; the nearest demonstrated velocity makes
     a static picture of what the policy does at each point when it arrives as the demos did.
     """
-    from casf.bench.lasa import observe
-
     points = torch.cat([d[:-1] for d in demos]).float()
     velocities = torch.cat([(d[1:] - d[:-1]) / dt for d in demos]).float()
 
