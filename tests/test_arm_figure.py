@@ -166,3 +166,36 @@ def test_the_arm_benchmark_pictures_show_the_episode_where_the_unshaped_policy_c
     stem = "arm_panda_hammer_body"
     assert [f.name for f in figures] == [f"{stem}_ee.png", f"{stem}_none_swept.png", f"{stem}_casf-barrier_swept.png"]
     assert all(iio.imread(f).std() > 5 for f in figures)  # drawn, not blank
+
+
+@pytest.mark.parametrize("method, robot_label", [("casf-barrier", "shaped by casf-barrier"), ("none", "unshaped policy")])
+def test_the_swept_figure_has_a_title_a_key_and_a_caption(scene, tmp_path, monkeypatch, method, robot_label):
+    import casf.plots.files as files
+    from casf.plots.arm_figure import plot_swept
+
+    drawn = []
+    save = files.save_figure
+    monkeypatch.setattr(files, "save_figure", lambda fig, out, dpi: drawn.append(fig) or save(fig, out, dpi))
+    out = plot_swept(scene[0].model, trajectory(scene, 3), tmp_path / "s.png", title="panda hammer: m", caption="Six poses.",
+                     method=method, width=400, height=300)
+    (fig,) = drawn
+    (ax,) = fig.axes
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert ax.get_title() == "panda hammer: m" and [t.get_text() for t in fig.texts] == ["Six poses."]
+    assert labels[:2] == ["obstacle (not seen in training)", "task objects (no collision)"] and robot_label in labels[2]
+    assert out.is_file() and red(iio.imread(out)[..., :3]).sum() > 50  # the render with its obstacle inside
+
+
+def test_the_swept_caption_gives_mujocos_verdict_and_why_the_episode_is_shown():
+    from types import SimpleNamespace
+
+    from casf.plots.arm_rollouts import swept_caption
+
+    def episode(clearance):
+        return SimpleNamespace(clearance=np.array(clearance))
+
+    runs = SimpleNamespace(obstacles=[[SPHERE], []], results={"none": [episode([0.1, -0.012]), episode([1.0])],
+                                                              "casf-barrier": [episode([0.1, 0.0071]), episode([1.0])]})
+    assert "collision, 12.0 mm deep" in swept_caption(runs, 0, "none")
+    assert "7.1 mm clear at the closest; the first episode in which the unshaped policy collides" in swept_caption(runs, 0, "casf-barrier")
+    assert "no obstacle in this episode; the first episode." in swept_caption(runs, 1, "none")  # never 1000 mm
