@@ -307,6 +307,34 @@ def test_the_shape_figure_draws_the_field_of_every_observation(tmp_path, observa
     assert plot_lasa_shape(run, tmp_path / "line.png", resolution=6).stat().st_size > 0
 
 
+def test_the_shape_figure_reads_alone(tmp_path, monkeypatch):
+    """Every method's panel title clear of its neighbours' (two lines: the method, then its numbers), and a key whose
+    every entry is drawn in a colour the dark end of the correction's colour map does not hide."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    import casf.plots.lasa_figure as figure
+    from casf.bench.lasa import lasa_config, run_shape
+    from casf.methods import METHODS
+
+    drawn, save = [], figure.save_figure
+    monkeypatch.setattr(figure, "save_figure", lambda fig, out, dpi: drawn.append(fig) or save(fig, out, dpi))
+    protocol = LasaProtocol(detour_copies=1, starts=2, ensemble=1, budget_factor=0.2)
+    tiny = dict(steps=3, hidden=16, depth=1, time_embed=8, warmup_steps=1, batch_size=8)
+    figure.plot_lasa_shape(run_shape("Line", METHODS, protocol, lasa_config(protocol, **tiny), tmp_path, progress=False),
+                           tmp_path / "line.png", resolution=6)
+    (fig,) = drawn
+    canvas = FigureCanvasAgg(fig)  # (save_figure closed the figure: laid out again on a canvas of its own)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    titles = [ax.title.get_window_extent(renderer) for ax in fig.axes if ax.get_title()]
+    assert len(titles) == len(METHODS)
+    assert not any(a.overlaps(b) for i, a in enumerate(titles) for b in titles[i + 1:])
+    (key,) = fig.legends
+    assert "held-out test demo" in [t.get_text() for t in key.get_texts()]
+    colours = [h.get_color() for h in key.legend_handles if hasattr(h, "get_color")]
+    assert "k" not in colours and "black" not in colours
+
+
 @pytest.mark.parametrize("setting", [{"restore_speed": 2.0}, {"side": "plan"}])
 @pytest.mark.parametrize("tuning", ["train", "per-shape"])
 def test_the_barrier_settings_reach_the_barrier_methods_and_no_other(tmp_path, tuning, setting, monkeypatch):

@@ -8,6 +8,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
 import torch  # noqa: E402
 from torch import Tensor  # noqa: E402
 
@@ -18,6 +20,8 @@ from casf.methods import make_handler  # noqa: E402
 from casf.plots.fields2d import draw_obstacles, draw_shaped_field  # noqa: E402
 from casf.plots.files import save_figure
 from casf.policy import FlowController  # noqa: E402
+
+TEST_DEMO_COLOR = "lime"  # the held-out demonstration: visible on the dark end of the correction's colour map
 
 
 def policy_field(policy: FlowController, demos: list[Tensor], dt: float, observation: str = "position-velocity",
@@ -63,20 +67,23 @@ def plot_lasa_shape(run, out: str | Path, resolution: int = 45) -> Path:
         draw_obstacles(ax, stack, extent)
         for demo in run.shape.demos:
             ax.plot(demo[:, 0], demo[:, 1], color="0.75", linewidth=0.6, zorder=2)
-        ax.plot(run.truth[:, 0], run.truth[:, 1], color="k", linewidth=1.0, label="test demo", zorder=2)
-        ax.plot(run.paths["none"][:, 0, 0], run.paths["none"][:, 0, 1], "--", color="tab:orange", linewidth=1.4,
-                label="unshaped SFP", zorder=4)
+        ax.plot(run.truth[:, 0], run.truth[:, 1], color=TEST_DEMO_COLOR, linewidth=1.2, zorder=3.5)  # above the obstacle it crosses
+        ax.plot(run.paths["none"][:, 0, 0], run.paths["none"][:, 0, 1], "--", color="tab:orange", linewidth=1.4, zorder=4)
         path = run.paths[method]
         ax.plot(path[:, 1:, 0], path[:, 1:, 1], color="tab:cyan", linewidth=0.6, alpha=0.6, zorder=5)
-        ax.plot(path[:, 0, 0], path[:, 0, 1], color="tab:cyan", linewidth=2.0, label=method, zorder=5)
+        ax.plot(path[:, 0, 0], path[:, 0, 1], color="tab:cyan", linewidth=2.0, zorder=5)
         ax.plot(*path[0, 0], "o", color="tab:cyan", zorder=6)
         row = next(r for r in run.rows if r["method"] == method)
-        ax.set(title=f"{method}: mFD {row['masked_frechet']:.3f}±{row['masked_frechet_std']:.3f}, MPD {row['mpd']:.3f}",
-               xlim=extent[:2], ylim=extent[2:],
-               aspect="equal", xticks=[], yticks=[])
+        ax.set_title(f"{method}\nmFD {row['masked_frechet']:.3f} ± {row['masked_frechet_std']:.3f}, MPD {row['mpd']:.3f}", fontsize=10)
+        ax.set(xlim=extent[:2], ylim=extent[2:], aspect="equal", xticks=[], yticks=[])
     for ax in list(axes.flat)[len(methods):]:
         ax.set_visible(False)
-    axes.flat[0].legend(loc="lower left", fontsize=7)
+    key = [Line2D([], [], color="0.75", linewidth=0.8, label="demonstrations"),
+           Line2D([], [], color=TEST_DEMO_COLOR, linewidth=1.2, label="held-out test demo"),
+           Line2D([], [], color="tab:orange", linestyle="--", linewidth=1.4, label="unshaped SFP, first start"),
+           Line2D([], [], color="tab:cyan", linewidth=2.0, marker="o", label="the panel's method, first start (thin: the others)"),
+           Patch(facecolor="0.35", edgecolor="k", label="obstacle")]
+    fig.legend(handles=key, loc="outside lower center", ncol=len(key), fontsize=9, frameon=False)
     fig.colorbar(image, ax=axes, shrink=0.6, label="correction ‖ṽ − v‖ of the policy field at t = 0")
     fig.suptitle(f"LASA {run.shape.name}: policy field shaped by each method, closed-loop rollouts from "
                  f"{run.paths['none'].shape[1]} starts")
