@@ -69,19 +69,21 @@ def cmd_bench_pusht(args: argparse.Namespace) -> None:
     require_number(args.margin, "--margin")
     if args.protocol == "sfp" and (args.scenario or args.methods):
         raise ValueError("--protocol sfp runs the bare policy without obstacles: drop --scenario and --methods")
+    if args.protocol == "sfp":
+        scenario, name, methods = Scenario(), "none (SFP protocol)", ["none"]
+    else:  # the scenario and the methods named, before the policy and the data load
+        name = args.scenario or "prototype"
+        scenario = default_scenario(name) if not name.endswith(".json") else load_scenario(name)
+        methods = parse_methods(args.methods)
+    data_path = pusht_data(args)
     policy = load_pusht_policy(args.policy)
     obs = observation_kind(policy.config)
     if args.obs not in (None, obs):
         raise ValueError(f"{args.policy} is a {obs} policy, not {args.obs}")
-    data = load_pusht(pusht_data(args))
+    data = load_pusht(data_path)
     threshold = float(demo_final_coverage(data).min())
     print(f"success threshold: final coverage > {threshold:.4f} (the lowest final coverage of the {len(data)} demonstrations)")
-    if args.protocol == "sfp":
-        scenario, name, methods = Scenario(), "none (SFP protocol)", ["none"]
-    else:
-        name = args.scenario or "prototype"
-        scenario = default_scenario(name) if not name.endswith(".json") else load_scenario(name)
-        methods = parse_methods(args.methods)
+    if args.protocol != "sfp":
         print(f"scenario {name}: {crossing_fraction(scenario, [s[:, :2] for s in data.states]):.3f} of the demonstrations cross it")
     rows, episodes = run_pusht(policy, scenario, name, methods, protocol, threshold, obs=obs, margin_px=args.margin,
                                log=lambda line: print(line, file=sys.stderr, flush=True))
