@@ -14,7 +14,7 @@ SRC = Path(casf.__file__).resolve().parent.parent
 # Low to high: a module may import its own package and the packages of its layer's predecessors, never a package of
 # its own layer or above. Derived from the code (docs/architecture.md says why each sits where it does).
 LAYERS = (
-    ("checks", "checkpoint_meta", "data", "eval", "deploy"),  # no casf import at all
+    ("checks", "checkpoint_meta", "data", "eval", "deploy", "qp"),  # no casf import at all
     ("checkpoint",),
     ("fields",),
     ("handler", "robots"),

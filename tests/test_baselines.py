@@ -141,7 +141,7 @@ def test_cbf_inside_two_opposing_obstacles_relaxes_instead_of_raising():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_one_constraint_takes_the_closed_form_in_either_precision(dtype, monkeypatch):
     """K = 1 never needs the solver, and a correction's float32 rounding (~1e−7 of its terms) is not a relaxation."""
-    import casf.baselines.halfspace_qp as qp
+    import casf.qp as qp
 
     def no_solver(*args):
         raise AssertionError("one constraint went to the per-sample solver")

@@ -91,7 +91,7 @@ def test_pair_distances_are_reused_until_the_configuration_or_an_obstacle_change
     constraints = RobotConstraints(panda, sphere)
     calls = []
     compute = constraints._pair_distances
-    constraints._pair_distances = lambda x: calls.append(len(x)) or compute(x)
+    constraints._pair_distances = lambda x, *rest: calls.append(len(x)) or compute(x, *rest)
     q = random_q(panda, 2, 5)
     first = constraints.checked_t(q.T.contiguous())
     assert torch.equal(constraints.rows_t(q.T.contiguous()).checked, first)  # the rows reuse the check's distances
@@ -207,7 +207,7 @@ def test_pullback_metric_is_spd_solves_and_is_the_identity_far_away(robot):
     assert (m - torch.eye(robot.dof, dtype=F64)).abs().amax() > 1e-2  # the obstacle shapes some samples
     u = shaper(q, v)
     assert torch.allclose((m @ u.unsqueeze(-1)).squeeze(-1), v, atol=1e-6 * (1 + m.abs().amax()))
-    far = PullbackCASF(robot, [Sphere([25.0, 25.0, 25.0], 0.1)], limits=False)
+    far = PullbackCASF(robot, [Sphere([25.0, 25.0, 25.0], 0.1)], limits=False, velocity_limits=False)  # the metric alone
     assert torch.allclose(far(q, v), v, atol=1e-12) and torch.allclose(far.metric(q, v), torch.eye(robot.dof, dtype=F64).expand(64, -1, -1))
 
 
@@ -355,7 +355,7 @@ def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_bloc
     lost = {}
     for tau in (0.0, 1.0):
         for name in ("casf-barrier", "casf-directional"):
-            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(q, v)
+            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau, velocity_limits=False)(q, v)
             lost[name, tau] = float((jac_ee[0] @ u[0] - hand).norm() / hand.norm())
             assert approach(u) < 1e-4, (name, tau)  # the blocked point does not approach
     for name in ("casf-barrier", "casf-directional"):
@@ -370,7 +370,7 @@ def test_hand_tracking_gives_back_the_hand_velocity_the_metric_took_and_the_bloc
     for name in ("casf-barrier", "casf-directional"):
         median = {}
         for tau in (0.0, 1.0):
-            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau)(qs, v)
+            u = make_handler(name, fields, robot=panda, escape=6.0, track=tau, velocity_limits=False)(qs, v)
             median[tau] = float((((jac_ee @ u[..., None])[..., 0] - hand).norm(dim=-1) / hand.norm(dim=-1)).median())
         assert median[1.0] < 0.4 * median[0.0], (name, median)
 
@@ -386,7 +386,8 @@ def test_hand_tracking_changes_nothing_far_from_obstacles_and_checks_its_argumen
     v = torch.randn(16, robot.dof, generator=torch.Generator().manual_seed(6), dtype=F64)
     far = [Sphere([25.0, 25.0, 25.0], 0.1)]
     for track in (0.0, 0.5, 1.0):
-        assert torch.allclose(PullbackCASF(robot, far, limits=False, escape=6.0, anticipate=0.6, track=track)(q, v), v, atol=1e-12)
+        assert torch.allclose(PullbackCASF(robot, far, limits=False, escape=6.0, anticipate=0.6, track=track,
+                                           velocity_limits=False)(q, v), v, atol=1e-12)
     for bad in (-0.1, 1.5, float("nan")):
         with pytest.raises(ValueError, match="track must be in"):
             PullbackCASF(robot, far, track=bad)

@@ -5,6 +5,7 @@ The public API, re-exported here and kept stable:
 - distance fields: :class:`Sphere`, :class:`Box`, :class:`Cylinder`, :class:`Capsule`,
   :class:`HalfSpace`, :class:`InsideBox`, :class:`JointLimits`, :class:`Union`,
   :class:`Intersection`, :class:`Negation`, :class:`Polygon` (2-D), :class:`NeuralSDF` (learned);
+  :class:`Moving` (any of them in rigid motion);
 - constraint handlers, each called as ``handler(x, v)``: :class:`CASF`,
   :class:`HardProjection`, :class:`CBFQP`, :class:`NoShaping`;
 - robots in configuration space: :class:`Robot` (kinematics, body points, joint limits) and
@@ -34,6 +35,7 @@ _EXPORTS = {
     "InsideBox": "casf.fields",
     "Intersection": "casf.fields",
     "JointLimits": "casf.fields",
+    "Moving": "casf.fields",
     "Negation": "casf.fields",
     "NeuralSDF": "casf.fields",
     "NoShaping": "casf.handler",

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from casf.checks import check_finite, check_points, check_same_shape
+from casf.checks import check_finite, check_points, check_same_shape, require_number
 from casf.fields import DistanceField, FieldStack
 
 
@@ -32,6 +32,30 @@ class ConstraintHandler(nn.Module):
             self.constraints = fields
         else:
             self.constraints = FieldStack(fields)
+        self._time_unit = 1.0
+
+    @property
+    def time_unit(self) -> float:
+        """Seconds per unit of the time the handler is stepped in (default 1: dt in seconds, velocities per second).
+
+        Fields in motion move per second and joint speed limits are per second; a caller that integrates in
+        another time (a streaming policy's flow time: one unit is (T_p − 1) control periods) sets it, and the
+        handler converts both."""
+        return self._time_unit
+
+    @time_unit.setter
+    def time_unit(self, seconds: float) -> None:
+        self._time_unit = require_number(seconds, "time_unit", positive=True)
+
+    @property
+    def moving(self) -> bool:
+        """Whether a constraint moves (a :class:`casf.fields.Moving` among the fields)."""
+        return bool(getattr(self.constraints, "moving", None))
+
+    def _advance(self, h: Tensor) -> None:
+        """After a step of length h (one per sample, in the handler's time): the fields in motion move on by as much."""
+        if self.moving:
+            self.constraints.advance(h.reshape(-1) * self._time_unit)
 
     @property
     def dim(self) -> int | None:
@@ -62,14 +86,17 @@ class ConstraintHandler(nn.Module):
         """One Euler step per sample: (x⁺ = x + h ṽ, h) with h <= dt; x, v (..., D), dt scalar or (...).
 
         This default takes the whole step, h = dt: the handler promises nothing in discrete
-        time. Handlers with a discrete-time guarantee (the barrier CASF) shorten h per sample.
+        time. Handlers with a discrete-time guarantee (the barrier CASF) shorten h per sample. Fields in
+        motion then move on by the step taken (their clocks, :meth:`casf.fields.Moving.advance`).
         ``deadline`` (a ``time.perf_counter()`` reading, or None): a handler that searches for its
         step stops searching there and takes the step it can prove safe unchecked (the barrier's
         line search); :func:`casf.integrators.handler_euler` passes it when it has a wall-clock
         budget, so a subclass that overrides this method takes the argument too.
         """
         h = self._step_lengths(x, v, dt)
-        return x + h.unsqueeze(-1) * self(x, v), h
+        x_next = x + h.unsqueeze(-1) * self(x, v)
+        self._advance(h)
+        return x_next, h
 
     def _step_lengths(self, x: Tensor, v: Tensor, dt: Tensor | float) -> Tensor:
         """dt as a tensor of shape x.shape[:-1], checked finite and >= 0 (x and v checked too)."""

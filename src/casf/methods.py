@@ -51,11 +51,13 @@ def make_handler(name: str, fields: DistanceField | Sequence[DistanceField], rob
 def _robot_handler(name: str, fields, robot, **overrides) -> ConstraintHandler:
     from casf.robots.constraints import RobotConstraints
     from casf.shaping import PullbackCASF
+    from casf.shaping.pullback import joint_speeds
 
     if name == "none":
         return NoShaping()
     if name in ("projection", "cbf"):
         every_pair = RobotConstraints(robot, fields, nearest=10**9)  # one row per body point and obstacle
+        overrides.setdefault("velocity_limits", joint_speeds(robot, True))  # the joint speed box, as PullbackCASF keeps
         return HardProjection(every_pair, **overrides) if name == "projection" else CBFQP(every_pair, **overrides)
     schedules = {"casf": ("paper", False, "body"), "casf-barrier": ("barrier", False, "body"),
                  "casf-directional": ("barrier", True, "body"), "ee-casf": ("barrier", False, "ee")}

@@ -19,7 +19,7 @@ path (evidence, not a proof: trajectory optimisation over the whole joint path w
 on the seeds it was tried on, docs/arm.md). The obstacle is *avoidable* if the hand stays within ``tolerance`` of
 x*(t) at every step (the QP keeps the clearance). The QP is solved in whitened variables
 u = Lᵀ δq (P = L Lᵀ), where it is the closest point to v = −L⁻¹ c under half-spaces, by
-:func:`casf.baselines.halfspace_qp.solve_halfspace_qp` (closed form for one active row, daqp
+:func:`casf.qp.solve_halfspace_qp` (closed form for one active row, daqp
 for the rest): batched over episodes, each with its own plan and sphere.
 """
 
@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from casf.arm.demos import stack_padded
-from casf.baselines.halfspace_qp import solve_halfspace_qp
+from casf.qp import solve_halfspace_qp
 from casf.robots import Robot
 
 TOLERANCE = 0.02  # m: the hand's largest allowed distance from the expert's path

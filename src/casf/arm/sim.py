@@ -33,10 +33,12 @@ class ArmSim:
         visuals: task geometry specs, drawn only.
         dt: the control period (s), a multiple of the physics time step.
         carried_object: add a mocap cube (the shelf task's object), placed with ``set_object``.
+        obstacle_path: obstacles that move: t (s since reset) -> their frames' positions (K, 3), each obstacle's spec in
+            its own frame (MuJoCo mocap bodies, moved at every physics step).
     """
 
     def __init__(self, robot: Robot, obstacles: list[dict], visuals: list[dict] = (), dt: float = 0.05,
-                 carried_object: bool = False):
+                 carried_object: bool = False, obstacle_path=None):
         import mujoco
 
         def add_object(spec):
@@ -44,7 +46,10 @@ class ArmSim:
             body.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[OBJECT_HALF] * 3, contype=0, conaffinity=0, rgba=[0.2, 0.6, 0.3, 1])
 
         self.robot = robot
-        self.scene = MujocoScene(robot, obstacles, visuals=list(visuals), edit=add_object if carried_object else None)
+        self.scene = MujocoScene(robot, obstacles, visuals=list(visuals), edit=add_object if carried_object else None,
+                                 moving=obstacle_path is not None)
+        self.obstacle_path = obstacle_path
+        self.time = 0.0
         self.model, self.data = self.scene.model, self.scene.data
         self.substeps = int(round(dt / self.model.opt.timestep))
         if self.substeps < 1 or abs(self.substeps * self.model.opt.timestep - dt) > 1e-9:
@@ -70,6 +75,8 @@ class ArmSim:
             raise ValueError(f"q0 must be {self.dof} finite joint values, got {q0.tolist()}")
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[self.qpos] = q0
+        self.time = 0.0
+        self._place_obstacles()
         mujoco.mj_forward(self.model, self.data)
         self._target = self._previous = np.asarray(q0, dtype=np.float64).copy()
 
@@ -108,8 +115,15 @@ class ArmSim:
             torque = m @ acc + self.data.qfrc_bias[self.dofadr]
             self.data.ctrl[self.actuators] = np.clip(torque, -self.torque_limit, self.torque_limit)
             mujoco.mj_step(self.model, self.data)
+            self.time += self.model.opt.timestep
+            self._place_obstacles()
             self.period_contact_depth = min(self.period_contact_depth, self._contact_distance())
         self._previous = self._target
+
+    def _place_obstacles(self) -> None:
+        """Moving obstacles where their path has them now (the next physics step collides them there)."""
+        if self.obstacle_path is not None:
+            self.scene.place_obstacles(self.obstacle_path(self.time))
 
     def _contact_distance(self) -> float:
         """The most negative distance among the physics' contacts between a robot geom and an obstacle (+inf if none)."""

@@ -64,8 +64,11 @@ __all__ = [
 
 
 def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: Tensor, dt: float, steps: int,
-            goal: Tensor, tolerance: float, observation: str = "position-velocity", commanded: float = 0.0) -> Tensor:
+            goal: Tensor, tolerance: float, observation: str = "position-velocity", commanded: float = 0.0,
+            world: Callable[[int], None] | None = None) -> Tensor:
     """Closed-loop rollouts of a point robot from starts (S, 2): positions (steps + 1, S, 2).
+
+    ``world(i)`` (optional) is called before control step i: a scene that moves (:mod:`casf.bench.moving2d`).
 
     Each step observes (x, ẋ), x alone, or (x, ẋ, x₀) with x₀ the rollout's start, and executes the
     policy's (shaped) next position; a rollout within ``tolerance`` of the goal stops there. The observed
@@ -83,7 +86,9 @@ def rollout(policy: FlowController, handler: ConstraintHandler | None, starts: T
     path = [pos]
     per_second = 1.0 / ((policy.config.pred_horizon - 1) * dt)  # v is per unit flow time
     with single_thread():
-        for _ in range(steps):
+        for i in range(steps):
+            if world is not None:
+                world(i)
             v = policy.commanded_velocity
             action = policy.act(observe(pos, prev, dt, observation, None if v is None else per_second * v.float(), commanded,
                                         origin), pos, handler)

@@ -9,10 +9,10 @@ from __future__ import annotations
 import shlex
 import sys
 
-from casf.cli import arm, demo, lasa, plots, pusht, sdf, speed
+from casf.cli import arm, demo, lasa, moving, plots, pusht, sdf, speed
 from casf.cli.args import Commands, Parser, check_common_options
 
-FAMILIES = (plots, speed, lasa, pusht, sdf, demo, arm)  # the order their commands appear in --help
+FAMILIES = (plots, speed, lasa, moving, pusht, sdf, demo, arm)  # the order their commands appear in --help
 
 
 def build_parser() -> Parser:

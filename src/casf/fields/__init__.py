@@ -1,8 +1,9 @@
 """Differentiable signed distance fields: positive where feasible, negative in violation."""
 
-from casf.fields.base import ConstraintRows, DistanceField
+from casf.fields.base import ConstraintRows, DistanceField, Motion
 from casf.fields.bounds import InsideBox, JointLimits
 from casf.fields.compose import FieldStack, Intersection, Negation, Union, as_field_list
+from casf.fields.moving import Moving
 from casf.fields.neural import NeuralSDF
 from casf.fields.polygon import Polygon
 from casf.fields.primitives import Box, Capsule, Cylinder, HalfSpace, Primitive, Sphere, box_distance
@@ -18,6 +19,8 @@ __all__ = [
     "InsideBox",
     "Intersection",
     "JointLimits",
+    "Motion",
+    "Moving",
     "Negation",
     "NeuralSDF",
     "Polygon",

@@ -32,7 +32,14 @@ class ConstraintRows(NamedTuple):
     - ``extra`` (R, B) or None: a constant stiffness e added to the row's scheduled one (the metric
       term becomes w (α + e) rate² n nᵀ): the pulled-back identity of the paper's J_iᵀ M_x,i J_i;
     - ``tangent`` (R,) bool or None: rows that only add metric (tangent directions of a pulled-back
-      identity), not constraints: no step bound, no approach gate.
+      identity), not constraints: no step bound, no approach gate;
+    - ``drift`` (R, B) or None (= 0): ∂d/∂t at fixed x, the part of ḋ = rate · n·ẋ + ∂d/∂t that a moving
+      constraint adds (negative where it approaches), per unit of the handler's time;
+    - ``sweep`` (2, R, B) or None: a rotating constraint's second-order terms (s₀, s₁): along a step of length h,
+      d(x + h u) at the constraint's pose after h is >= d + h (∇d·u + ∂d/∂t) − h² (s₀ + s₁ ‖u‖₁) (on top of the
+      curvature term);
+    - ``far_motion`` (2, B) or None: (W, s₁) for the pairs behind ``far``: their constraints' frames move any point
+      near them by at most h W + h² s₁ ‖u‖₁ over a step.
     """
 
     d: Tensor
@@ -43,6 +50,33 @@ class ConstraintRows(NamedTuple):
     far: Tensor | None = None
     extra: Tensor | None = None
     tangent: Tensor | None = None
+    drift: Tensor | None = None
+    sweep: Tensor | None = None
+    far_motion: Tensor | None = None
+
+    def in_time_unit(self, seconds: float) -> ConstraintRows:
+        """The rows for a handler whose time unit is ``seconds`` (its dt and velocities per that unit; the fields'
+        motion is per second): drift and W scale by it, the second-order terms s₀ by its square and s₁ by it."""
+        if seconds == 1.0 or (self.drift is None and self.far_motion is None):
+            return self
+        sweep = None if self.sweep is None else self.sweep * torch.tensor([seconds**2, seconds], dtype=self.sweep.dtype,
+                                                                          device=self.sweep.device)[:, None, None]
+        return self._replace(drift=None if self.drift is None else self.drift * seconds, sweep=sweep,
+                             far_motion=None if self.far_motion is None else self.far_motion * seconds)
+
+
+class Motion(NamedTuple):
+    """How a field's components move at the points it is asked about, batch last, each (K, C):
+
+    - ``drift``: ∂d/∂t at fixed x (−∇d · u(x), u the frame's velocity at x; −U‖∇d‖ for a speed bound U);
+    - ``speed``: W >= ‖u‖ at x, so the frame moves x's preimage by at most h W over a step of length h;
+    - ``spin``: ‖ω‖, and ``sweep``: ‖ω‖ (‖ω‖ ‖x − p‖ / 2 + ‖v‖), the rotation's second-order terms.
+    """
+
+    drift: Tensor
+    speed: Tensor
+    spin: Tensor
+    sweep: Tensor
 
 
 class DistanceField(nn.Module):
@@ -73,6 +107,7 @@ class DistanceField(nn.Module):
 
     unit_gradient: bool = False
     convex: bool = False
+    moves: bool = False  # a field in motion (:class:`casf.fields.Moving`): its components also have a :class:`Motion`
 
     def __init__(self, dim: int):
         super().__init__()

@@ -15,7 +15,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from casf.fields.base import ConstraintRows, DistanceField, nearest_component
+from casf.fields.base import ConstraintRows, DistanceField, Motion, nearest_component
 from casf.fields.primitives import HalfSpace, Primitive, concatenate
 
 
@@ -38,39 +38,99 @@ class FieldStack(nn.Module):
 
     Primitives of one class are merged into one batched field, wherever they stand in
     the list, so 32 spheres (or spheres, boxes and cylinders interleaved) cost one
-    evaluation per class; the components come back in the order of the list.
+    evaluation per class; the components come back in the order of the list. The merged
+    copy is made again whenever a member's tensors change (moved in place or replaced), so
+    moving one sphere of several is seen at the next evaluation. Fields in motion
+    (:class:`casf.fields.Moving`) also give each component's :class:`casf.fields.Motion`.
     """
 
     def __init__(self, fields: DistanceField | Sequence[DistanceField]):
         super().__init__()
         items = as_field_list(fields)
         self.dim = items[0].dim
-        merged, order = _merge_by_class(items)
-        self.fields = nn.ModuleList(merged)
+        self.members = nn.ModuleList(items)  # the fields as given: the tensors a user moves
+        self._groups, order = _group_by_class(items)
         self.num_components = len(order)
-        self.unit_gradient = all(f.unit_gradient for f in self.fields)
+        self.unit_gradient = all(f.unit_gradient for f in items)
         self.register_buffer("order", torch.tensor(order, dtype=torch.long), persistent=False)  # merged index of component k
         self.reordered = order != list(range(len(order)))
-        convexity = [c for f in self.fields for c in f.component_convexity()]
+        convexity = [c for g in self._groups for i in g for c in items[i].component_convexity()]
         self.register_buffer("convex", torch.tensor(convexity, dtype=torch.bool)[self.order], persistent=False)  # (K,)
         self.all_convex = all(convexity)
+        self.moving = [f for f in items if f.moves]  # also registered, as members
+        self._merged_key = None
+        self._merged = self._current()
+
+    @property
+    def fields(self) -> list[DistanceField]:
+        """The fields evaluated: the members, with the primitives of one class merged into one."""
+        return self._current()
+
+    @property
+    def rotates(self) -> bool:
+        """Whether a member spins now (its rows then carry the rotation's second-order terms)."""
+        return any(f.rotates for f in self.moving)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Distances (..., K) and unit normals (..., K, D) of every component (no input checks)."""
-        return self._stack([f._components(x) for f in self.fields], axis=-1)
+        return self._stack([f._components(x) for f in self._current()], axis=-1)
 
     def transposed(self, xt: Tensor) -> tuple[Tensor, Tensor]:
         """Batch last: xt (D, B) -> distances (K, B), unit normals (K, D, B)."""
-        return self._stack([f._components_t(xt) for f in self.fields], axis=0)
+        return self._stack([f._components_t(xt) for f in self._current()], axis=0)
+
+    def evaluate_t(self, xt: Tensor, ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Motion | None]:
+        """Batch last, fields in motion at their pose after ``ahead`` more (a number or one per sample): xt (D, B) ->
+        distances (K, B), unit normals (K, D, B) and every component's :class:`Motion` (K, B) (None if nothing moves)."""
+        if not self.moving:
+            return (*self.transposed(xt), None)
+        parts, motions = [], []
+        for f in self._current():
+            if f.moves:
+                d, g, m = f.evaluate_t(xt, ahead)
+            else:
+                (d, g), m = f._components_t(xt), None
+            parts.append((d, g))
+            motions.append(m)
+        d, n = self._stack(parts, axis=0)
+        zeros = torch.zeros_like(d[:0])
+        fields = [torch.cat([zeros.new_zeros(p[0].shape) if m is None else getattr(m, name) for p, m in zip(parts, motions)])
+                  for name in Motion._fields]
+        if self.reordered:
+            fields = [f.index_select(0, self.order) for f in fields]
+        return d, n, Motion(*fields)
 
     def rows_t(self, xt: Tensor) -> ConstraintRows:
-        """Every component a row (rate 1, no curvature term); the non-convex ones are checked after each step."""
-        d, n = self.transposed(xt)
-        return ConstraintRows(d, n, checked=None if self.all_convex else d[~self.convex])
+        """Every component a row (rate 1, no curvature term); the non-convex ones are checked after each step;
+        fields in motion add their drift ∂d/∂t (and, spinning, the rotation's second-order terms)."""
+        d, n, motion = self.evaluate_t(xt)
+        rows = ConstraintRows(d, n, checked=None if self.all_convex else d[~self.convex])
+        if motion is None:
+            return rows
+        return rows._replace(drift=motion.drift, sweep=torch.stack([motion.sweep, motion.spin]) if self.rotates else None)
 
-    def checked_t(self, xt: Tensor) -> Tensor:
-        """The distances of the non-convex components at xt (D, B) -> (C, B)."""
-        return self.transposed(xt)[0][~self.convex]
+    def checked_t(self, xt: Tensor, ahead: Tensor | float | None = None) -> Tensor:
+        """The distances of the non-convex components at xt (D, B) -> (C, B); fields in motion at their pose ``ahead``."""
+        return self.evaluate_t(xt, ahead)[0][~self.convex]
+
+    def advance(self, elapsed: Tensor | float) -> None:
+        """Move the clocks of the fields in motion on by ``elapsed`` (a number or one per sample)."""
+        for f in self.moving:
+            f.advance(elapsed)
+
+    def _current(self) -> list[DistanceField]:
+        """The members with the primitives of one class merged, merged again where a member's tensors changed (their
+        identity or version: moved in place or replaced); under torch.compile the merge the graph was traced with."""
+        if len(self._groups) == len(self.members):
+            return list(self.members)
+        if torch.compiler.is_compiling():
+            return self._merged
+        tensors = [t for g in self._groups if len(g) > 1 for i in g for t in self.members[i].buffers()]
+        key = None if any(t.is_inference() for t in tensors) else tuple((id(t), t._version) for t in tensors)  # no counter: merge again
+        if key is None or key != self._merged_key:
+            self._merged = [self.members[g[0]] if len(g) == 1 else concatenate([self.members[i] for i in g]) for g in self._groups]
+            self._merged_key = key
+        return self._merged
 
     def _stack(self, parts: list[tuple[Tensor, Tensor]], axis: int) -> tuple[Tensor, Tensor]:
         """Concatenate components along ``axis`` of d (the component axis); normalise non-unit gradients."""
@@ -87,9 +147,9 @@ class FieldStack(nn.Module):
         return d, g
 
 
-def _merge_by_class(items: list[DistanceField]) -> tuple[list[DistanceField], list[int]]:
+def _group_by_class(items: list[DistanceField]) -> tuple[list[list[int]], list[int]]:
     """Primitives grouped by class (in order of first appearance), other fields alone; and for every
-    component of the original list its index among the merged fields' components."""
+    component of the original list its index among the merged groups' components."""
     groups: list[list[int]] = []
     for i, f in enumerate(items):
         home = next((g for g in groups if isinstance(f, Primitive) and type(items[g[0]]) is type(f) and f.dim == items[g[0]].dim), None)
@@ -105,8 +165,16 @@ def _merge_by_class(items: list[DistanceField]) -> tuple[list[DistanceField], li
                 merged_index[(i, c)] = count
                 count += 1
     order = [merged_index[(i, c)] for i, f in enumerate(items) for c in range(f.num_components)]
-    merged = [items[g[0]] if len(g) == 1 else concatenate([items[i] for i in g]) for g in groups]
-    return merged, order
+    return groups, order
+
+
+def _still_members(fields: Sequence[DistanceField], name: str) -> list[DistanceField]:
+    """``fields`` as a list, refusing members in motion: a composed field moves as one (wrap it in Moving)."""
+    items = as_field_list(fields, name)
+    for i, f in enumerate(items):
+        if f.moves:
+            raise ValueError(f"{name}[{i}] is a Moving field: compose the still fields and wrap the result in Moving")
+    return items
 
 
 def _member_values(members: nn.ModuleList, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -134,7 +202,7 @@ class Union(DistanceField):
     """
 
     def __init__(self, fields: Sequence[DistanceField], smoothness: float = 0.0):
-        items = as_field_list(fields)
+        items = _still_members(fields, "fields")
         super().__init__(items[0].dim)
         if not smoothness >= 0.0:
             raise ValueError(f"smoothness must be >= 0, got {smoothness}")
@@ -176,7 +244,7 @@ class Intersection(DistanceField):
     """Forbidden only where every member is violated: d = max_i d_i, gradient of the maximising member."""
 
     def __init__(self, fields: Sequence[DistanceField]):
-        items = as_field_list(fields)
+        items = _still_members(fields, "fields")
         super().__init__(items[0].dim)
         self.members = nn.ModuleList(items)
         self.unit_gradient = all(f.unit_gradient for f in items)
@@ -198,7 +266,7 @@ class Negation(DistanceField):
     """
 
     def __init__(self, field: DistanceField):
-        (field,) = as_field_list(field, "field")
+        (field,) = _still_members(field, "field")
         super().__init__(field.dim)
         self.field = field
         self.unit_gradient = field.unit_gradient

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-from casf.fields import ConstraintRows, DistanceField, FieldStack
+from casf.fields import ConstraintRows, DistanceField, FieldStack, Motion
 from casf.fields.base import perpendicular_unit, unit_or_fallback
 from casf.robots.kinematics import point_positions
 from casf.robots.memo import LastAnswer
@@ -100,11 +100,11 @@ class RobotConstraints(nn.Module):
         ``frames`` those of :meth:`prepare_t` at qt, computed here when not given."""
         q = qt.T
         parts_d, parts_n, parts_rate, parts_curv = [], [], [], []
-        checked = far = None
+        checked = far = far_motion = moving = None
         if self.workspace is not None:
             frames = self.robot.frames(q) if frames is None else frames
             _, _, axes, anchors = frames
-            x, d_all, n_all = self._pairs(q, frames)  # (B, P, 3), (B, P·K), (B, P·K, 3)
+            x, d_all, n_all, motion = self._pairs(q, frames)  # (B, P, 3), (B, P·K), (B, P·K, 3), Motion (B, P·K) or None
             checked = d_all.T
             m = self.num_pairs_rows
             far_needed = self.pairs > m
@@ -112,8 +112,13 @@ class RobotConstraints(nn.Module):
             if far_needed:  # the (M+1)-th nearest pair bounds every pair that is not a row
                 far = torch.stack([d_sel[:, -1], torch.full_like(d_sel[:, -1], self.max_lever)])
                 d_sel, idx = d_sel[:, :m], idx[:, :m]
+                if motion is not None:  # every pair's frame speed W and spin, at most (a bound for those behind far)
+                    far_motion = torch.stack([motion.speed.amax(-1), motion.spin.amax(-1) * self.max_lever])
             k = self.workspace.num_components
             point = idx // k
+            if motion is not None:
+                drift, sweep0, spin = (torch.gather(t, 1, idx).T for t in (motion.drift, motion.sweep, motion.spin))
+                moving = (drift, torch.stack([sweep0, spin * self.lever.to(q)[point].T]))  # s₁ = ‖ω‖ L_i: the point's speed
             x_sel = torch.gather(x, 1, point.unsqueeze(-1).expand(-1, -1, 3))  # (B, M, 3)
             n_sel = torch.gather(n_all, 1, idx.unsqueeze(-1).expand(-1, -1, 3))  # (B, M, 3)
             g = self._gradients(x_sel, n_sel, axes, anchors, self.moves.to(q)[point])  # (B, M, Q)
@@ -137,7 +142,10 @@ class RobotConstraints(nn.Module):
             parts_rate.append(torch.ones_like(d_l))
             parts_curv.append(torch.zeros_like(d_l))
         rows = ConstraintRows(torch.cat(parts_d), torch.cat(parts_n), torch.cat(parts_rate), torch.cat(parts_curv),
-                              checked=checked, far=far)
+                              checked=checked, far=far, far_motion=far_motion)
+        if moving is not None:  # the pairs' drift and rotation terms; the other rows (tangent rows repeat their pair's) are still
+            rows = rows._replace(drift=self._padded(moving[0], rows.d),
+                                 sweep=torch.stack([self._padded(t, rows.d) for t in moving[1]]) if self.workspace.rotates else None)
         if self.identity is None:
             return rows
         m, limits = self.num_pairs_rows, rows.d.shape[0] - 3 * self.num_pairs_rows
@@ -146,18 +154,36 @@ class RobotConstraints(nn.Module):
         tangent = torch.cat([torch.zeros(m), torch.ones(2 * m), torch.zeros(limits)]).to(device=q.device, dtype=torch.bool)
         return rows._replace(extra=extra[:, None].expand_as(rows.d), tangent=tangent)
 
-    def checked_t(self, qt: Tensor) -> Tensor:
-        """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check."""
-        return self._pairs(qt.T)[1].T
+    @property
+    def moving(self) -> list:
+        """The workspace fields in motion (:class:`casf.fields.Moving`)."""
+        return [] if self.workspace is None else self.workspace.moving
 
-    def _pairs(self, q: Tensor, frames: tuple[Tensor, ...] | None = None) -> tuple[Tensor, Tensor, Tensor]:
-        """q (B, Q) (and its frames, when known) -> the body points (B, P, 3), every pair's inflated distance (B, P·K)
-        and workspace normal (B, P·K, 3); the last answer is kept (the check's accepted state is the next step's) while the
+    def advance(self, elapsed: Tensor | float) -> None:
+        """Move the clocks of the workspace fields in motion on by ``elapsed`` s (a number or one per sample)."""
+        if self.workspace is not None:
+            self.workspace.advance(elapsed)
+
+    def _padded(self, pairs: Tensor, like: Tensor) -> Tensor:
+        """A value of the pair rows (M, B) for every row (R, B): repeated for their tangent rows, 0 for the joint limits."""
+        tangents = [pairs, pairs] if self.identity is not None else []
+        return torch.cat([pairs, *tangents, like.new_zeros(like.shape[0] - pairs.shape[0] * (1 + len(tangents)), like.shape[1])])
+
+    def checked_t(self, qt: Tensor, ahead: Tensor | float | None = None) -> Tensor:
+        """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check; fields in motion at their pose ``ahead``
+        s later (one per sample)."""
+        return self._pairs(qt.T, ahead=ahead)[1].T
+
+    def _pairs(self, q: Tensor, frames: tuple[Tensor, ...] | None = None,
+               ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Tensor, Motion | None]:
+        """q (B, Q) (and its frames, when known) -> the body points (B, P, 3), every pair's inflated distance (B, P·K),
+        workspace normal (B, P·K, 3) and, where fields move, :class:`casf.fields.Motion` (B, P·K) (at their pose
+        ``ahead`` later); the last answer is kept (the check's accepted state is the next step's) while the
         obstacles' tensors are unchanged (their version counters). Not kept under torch.compile, which traces the
-        arithmetic, nor where an obstacle tensor has no version counter (made under torch.inference_mode: a move in
-        place would not be seen) or takes part in autograd (each backward needs its own graph)."""
+        arithmetic, nor ahead of the fields' clocks, nor where an obstacle tensor has no version counter (made under
+        torch.inference_mode: a move in place would not be seen) or takes part in autograd (each backward needs its own graph)."""
         tensors = (*self.workspace.parameters(), *self.workspace.buffers())
-        memo = not (torch.compiler.is_compiling() or any(t.is_inference() for t in tensors)
+        memo = not (ahead is not None or torch.compiler.is_compiling() or any(t.is_inference() for t in tensors)
                     or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)))
         if memo:
             state = tuple((id(t), t._version) for t in tensors)
@@ -166,17 +192,29 @@ class RobotConstraints(nn.Module):
                 return kept
         rot, origin, _, _ = self.robot.frames(q) if frames is None else frames
         x = point_positions(rot, origin, self.local.to(q), self.link)
-        pairs = (x, *self._pair_distances(x))
+        pairs = (x, *self._pair_distances(x, ahead))
         return self._last_pairs.put(q, pairs, state) if memo else pairs
 
-    def _pair_distances(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """Points (B, P, 3) -> every pair's inflated distance (B, P·K) and workspace normal (B, P·K, 3)."""
+    def _pair_distances(self, x: Tensor, ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Motion | None]:
+        """Points (B, P, 3) -> every pair's inflated distance (B, P·K), workspace normal (B, P·K, 3) and motion (or None)."""
         b, p, _ = x.shape
-        d, n = self.workspace.transposed(x.reshape(-1, 3).T.contiguous())  # (K, B·P), (K, 3, B·P)
+        offset = self.offset.to(x)[:, None]
+        if not self.workspace.moving:
+            d, n = self.workspace.transposed(x.reshape(-1, 3).T.contiguous())  # (K, B·P), (K, 3, B·P)
+            k = d.shape[0]
+            d = d.T.reshape(b, p, k) - offset
+            n = n.permute(2, 0, 1).reshape(b, p, k, 3)
+            return d.reshape(b, p * k), n.reshape(b, p * k, 3), None
+        # point-major columns (p B + b), so that a state per sample applies to every point of its sample
+        d, n, motion = self.workspace.evaluate_t(x.transpose(0, 1).reshape(-1, 3).T.contiguous(), ahead)  # (K, P·B), (K, 3, P·B)
         k = d.shape[0]
-        d = d.T.reshape(b, p, k) - self.offset.to(x)[:, None]
-        n = n.permute(2, 0, 1).reshape(b, p, k, 3)
-        return d.reshape(b, p * k), n.reshape(b, p * k, 3)
+
+        def per_pair(t: Tensor) -> Tensor:  # (K, P·B) -> (B, P·K)
+            return t.reshape(k, p, b).permute(2, 1, 0).reshape(b, p * k)
+
+        d = (d.reshape(k, p, b).permute(2, 1, 0) - offset).reshape(b, p * k)
+        n = n.reshape(k, 3, p, b).permute(3, 2, 0, 1).reshape(b, p * k, 3)
+        return d, n, Motion(*(per_pair(t) for t in motion))
 
     def _gradients(self, x: Tensor, n: Tensor, axes: Tensor, anchors: Tensor, moves: Tensor) -> Tensor:
         """g = J_iᵀ n (B, M, Q): per joint, n · (a_j × (x − o_j)) for hinges, n · a_j for slides."""
@@ -190,3 +228,4 @@ class RobotConstraints(nn.Module):
             hinge = self.robot.hinge.to(x)
             g = hinge * g + (1.0 - hinge) * (nx * ax + ny * ay + nz * az)
         return g * moves
+

@@ -26,7 +26,22 @@ HOME = {
     "panda": [0.0, np.pi / 16.0, 0.0, -np.pi / 2.0 - np.pi / 3.0, 0.0, np.pi - 0.2, np.pi / 4.0],
     "ur5e": [-0.470, -1.735, 2.480, -2.275, -1.590, -1.991],
 }
+# Joint speed limits from the makers' data sheets (rad/s), in the order of q: the MJCF files carry none.
+# Franka Emika Panda: 2.175 rad/s joints 1-4, 2.61 rad/s joints 5-7; Universal Robots UR5e: 180 °/s every joint.
+VELOCITY_LIMITS = {"panda": [2.175] * 4 + [2.61] * 3, "ur5e": [np.pi] * 6}
 HINGE, SLIDE = 3, 2  # mujoco.mjtJoint values
+
+
+def urdf_velocity_limits(path: Path, joint_names: list[str]) -> np.ndarray:
+    """The ``<limit velocity=...>`` of each named joint of a URDF file (+inf where it has none): (Q,)."""
+    import xml.etree.ElementTree as ElementTree
+
+    found = {}
+    for joint in ElementTree.parse(path).getroot().iter("joint"):
+        limit = joint.find("limit")
+        if limit is not None and limit.get("velocity") is not None:
+            found[joint.get("name")] = float(limit.get("velocity"))
+    return np.array([found.get(name, np.inf) for name in joint_names])
 
 
 def model_path(name_or_path: str | Path) -> Path:

@@ -9,6 +9,7 @@ Kinematics run in torch (batched, any float dtype and device) or, for at most
 ``SMALL_BATCH`` configurations on the CPU, through MuJoCo's ``mj_kinematics`` (C),
 which avoids torch's per-operation cost; the two agree to 1e-10 (tests).
 Self-collision is out of scope: the points serve workspace obstacles.
+``robot.velocity_limits`` (Q,) are the joints' speed limits (rad/s; +inf where unknown).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from casf.fields import JointLimits
 from casf.robots.body_points import cover_with_spheres
 from casf.robots.kinematics import TreeKinematics, mujoco_frames, points_and_jacobians
 from casf.robots.memo import LastAnswer
-from casf.robots.model import HINGE, HOME, kinematic_tree, load_mujoco, model_path
+from casf.robots.model import HINGE, HOME, VELOCITY_LIMITS, kinematic_tree, load_mujoco, model_path, urdf_velocity_limits
 
 SMALL_BATCH = 4
 _SPHERES: dict = {}  # the sphere covers computed in this process, by (model file, bodies, N, seed)
@@ -40,10 +41,12 @@ class Robot(nn.Module):
         ee_body: the end-effector body (default "right_hand" if the model has one, else its last body).
         home: the default configuration (default: the built-in robot's home, else mid-range).
         seed: the seed of the sphere cover's sampling.
+        velocity_limits: the joints' speed limits (rad/s, or m/s for slides), one value or one per joint;
+            default: a URDF's ``<limit velocity>``, the data sheet for the built-in robots, else +inf.
     """
 
     def __init__(self, path: str | Path, points_per_link: int = 15, ee_body: str | None = None, home=None,
-                 seed: int = 0, name: str | None = None):
+                 seed: int = 0, name: str | None = None, velocity_limits=None):
         super().__init__()
         self.model_path = Path(path)
         self.name = name or self.model_path.stem
@@ -60,6 +63,13 @@ class Robot(nn.Module):
         if self.home.shape != (self.dof,):
             raise ValueError(f"home must have {self.dof} entries (one per joint), got shape {tuple(self.home.shape)}")
         check_finite(self.home, "home")
+        if velocity_limits is None:
+            velocity_limits = (urdf_velocity_limits(self.model_path, self.joint_names) if self.model_path.suffix.lower() == ".urdf"
+                               else np.full(self.dof, np.inf))
+        speed = torch.as_tensor(np.broadcast_to(np.asarray(velocity_limits, dtype=np.float64), (self.dof,)).copy())
+        if speed.isnan().any() or (speed <= 0).any():
+            raise ValueError(f"velocity_limits must be > 0 (one per joint, rad/s), got {speed.tolist()}")
+        self.register_buffer("velocity_limits", speed)  # (Q,) rad/s
         moved = [b for b in range(1, len(tree.names)) if tree.ancestors[b].any()]
         points = _cached_spheres(self._mj_model, self.model_path, tuple(moved), points_per_link, seed)
         self.points_per_link = points_per_link
@@ -90,6 +100,7 @@ class Robot(nn.Module):
         """A built-in robot ("panda", "ur5e") or any MJCF / URDF file."""
         name = str(name_or_path)
         kwargs.setdefault("home", HOME.get(name))
+        kwargs.setdefault("velocity_limits", VELOCITY_LIMITS.get(name))
         return cls(model_path(name_or_path), name=name if name in HOME else None, **kwargs)
 
     @property

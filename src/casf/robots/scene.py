@@ -78,11 +78,14 @@ def _add_geom(body, spec: dict, name: str, collide: bool = True, rgba=OBSTACLE_R
                       fromto=[*spec["a"], *spec["b"]], **common)
 
 
-def add_obstacles(spec, specs: list[dict]) -> list[str]:
-    """Add the obstacles to a ``mujoco.MjSpec``'s world body as colliding geoms; returns their names."""
+def add_obstacles(spec, specs: list[dict], moving: bool = False) -> list[str]:
+    """Add the obstacles to a ``mujoco.MjSpec``'s world body as colliding geoms; returns their names.
+
+    ``moving``: each obstacle in a mocap body of its own (``casf_mover_i``, at the world origin to start with), so that
+    setting the body's ``mocap_pos`` / ``mocap_quat`` moves it rigidly, the spec's coordinates in the body's frame."""
     names = [f"casf_obstacle_{i}" for i in range(len(specs))]
-    for name, obstacle in zip(names, specs):
-        _add_geom(spec.worldbody, obstacle, name)
+    for i, (name, obstacle) in enumerate(zip(names, specs)):
+        _add_geom(spec.worldbody.add_body(name=f"casf_mover_{i}", mocap=True) if moving else spec.worldbody, obstacle, name)
     return names
 
 
@@ -106,13 +109,14 @@ class MujocoScene:
         visuals: drawn, non-colliding geoms in the same format (task geometry); with them the scene
             also gets a floor and a light, for rendering.
         edit: a function called with the ``mujoco.MjSpec`` before it is compiled (more bodies).
+        moving: the obstacles are mocap bodies, placed with :meth:`place_obstacles` (their specs in their own frames).
     """
 
-    def __init__(self, robot: Robot, specs: list[dict], visuals: list[dict] | None = None, edit=None):
+    def __init__(self, robot: Robot, specs: list[dict], visuals: list[dict] | None = None, edit=None, moving: bool = False):
         import mujoco
 
         spec = mujoco.MjSpec.from_file(str(robot.model_path))
-        names = add_obstacles(spec, specs)
+        names = add_obstacles(spec, specs, moving)
         if visuals is not None:
             add_visuals(spec, visuals)
         if edit is not None:
@@ -125,6 +129,19 @@ class MujocoScene:
                             and (self.model.geom_contype[g] or self.model.geom_conaffinity[g])]
         self.qpos = self.model.jnt_qposadr[np.argsort(robot.mujoco_model().jnt_qposadr)]
         self.dof = robot.dof
+        self.movers = ([int(self.model.body(f"casf_mover_{i}").mocapid[0]) for i in range(len(specs))] if moving else [])
+
+    def place_obstacles(self, positions: np.ndarray, rotations: np.ndarray | None = None) -> None:
+        """Put the moving obstacles' frames at positions (K, 3) (and rotations (K, 3, 3)); applied at the next kinematics."""
+        import mujoco
+
+        if not self.movers:
+            raise ValueError("this scene's obstacles are fixed: build it with moving=True")
+        positions = np.asarray(positions, dtype=np.float64).reshape(len(self.movers), 3)
+        for k, mocap in enumerate(self.movers):
+            self.data.mocap_pos[mocap] = positions[k]
+            if rotations is not None:
+                mujoco.mju_mat2Quat(self.data.mocap_quat[mocap], np.asarray(rotations[k], dtype=np.float64).reshape(-1))
 
     def clearance(self, q: np.ndarray, distmax: float = 1.0) -> np.ndarray:
         """Smallest signed distance between any moving robot collision geom and any obstacle, per q: (N, Q) -> (N,).

@@ -10,9 +10,11 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from casf.qp import check_solver
 from casf.checks import check_finite, check_points, check_same_shape, per_entry, require_number, require_positive
 from casf.fields import ConstraintRows, DistanceField, FieldStack
 from casf.handler import ConstraintHandler
+from casf.shaping.give_way import give_way
 from casf.shaping.metric import apply_inverse_metric, dense_metric
 from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
 from casf.shaping.side import PlanExits, plan_exits, toward_exit
@@ -95,6 +97,20 @@ class CASF(ConstraintHandler):
     (:func:`approach_gate`): velocities moving away from or along a constraint
     are returned unchanged by it; the barrier guarantee still holds.
 
+    **A world that moves** (fields wrapped in :class:`casf.Moving`): a constraint's rate is ḋ = rate · n·ṽ + ∂d/∂t,
+    and both guarantees hold for it. The step bound takes each row's approach as a = −rate · n·ṽ − ∂d/∂t (the
+    tangent bound in the obstacle's frame: exact for a translating convex field, with the rotation's second-order
+    terms for a spinning one; :mod:`casf.fields.moving`), and end-of-step checks see the obstacle where it is after
+    the step. The metric alone cannot move a state away from an obstacle that comes to it (with v = 0 nothing
+    moves): where one approaches faster than the barrier allows, the handler *gives way* — the smallest motion
+    along the normals that restores the barrier condition (:mod:`casf.shaping.give_way`), the identity again once
+    the obstacle is far or leaving; a sample where that is impossible within the velocity limits is counted in
+    ``infeasible_samples`` (and ``last_infeasible``). Each step moves the fields' clocks on by the time it took.
+
+    ``velocity_limits`` l (one value or one per axis, per second: a robot's joint speeds): the executed velocity
+    keeps |ṽ_j| <= l_j — the shaped velocity is scaled into the box (every approach scales with it, so the barrier
+    holds) before giving way, which stays inside it.
+
     The constraints come as rows (:class:`casf.fields.ConstraintRows`): from distance fields
     here (every component a row), or pulled back from a robot's body points
     (:class:`casf.PullbackCASF`), where a row also carries its rate ‖∇d‖ — the normal
@@ -116,6 +132,8 @@ class CASF(ConstraintHandler):
         restore_speed: c >= 1, the most a slowed velocity is sped back up towards ‖v‖ (1: off).
         slide: spend a short Euler step's remaining time along the binding constraint (barrier schedule).
         side: ``"flow"`` or ``"plan"``: which way round a blocked flow goes (above).
+        velocity_limits: None, or the most |ṽ_j| may be per second (a number, or one per axis).
+        solver: the QP solver (``qpsolvers``) of the give-way where several rows need it at once.
         compile: run the two stages (fields and gains; the solve) through ``torch.compile``
             with dynamic batch size. Compiled separately on purpose: fused into one graph,
             inductor recomputes the normals inside every entry of the D×D system (6× slower).
@@ -141,6 +159,8 @@ class CASF(ConstraintHandler):
         restore_speed: float = 1.0,
         slide: bool = False,
         side: str = "flow",
+        velocity_limits: float | Sequence[float] | Tensor | None = None,
+        solver: str = "daqp",
         compile: bool = False,
     ):
         if schedule not in SCHEDULES:
@@ -179,6 +199,17 @@ class CASF(ConstraintHandler):
         require_positive(self.alpha, "alpha", allow_zero=True)  # α = 0: a row without shaping
         if (self.beta <= -1.0).any():
             raise ValueError(f"beta must be > -1 (M positive definite), got {self.beta.tolist()}")
+        limits = None if velocity_limits is None else per_entry(velocity_limits, "velocity_limits", self.constraints.dim, "axis")
+        if limits is not None:
+            require_positive(limits, "velocity_limits")
+        self.register_buffer("velocity_limits", limits)  # (D,) per second, or None
+        self.solver = check_solver(solver)
+        self.infeasible_samples = 0  # samples the give-way could not make safe within the velocity limits, since reset_stats
+        self.last_infeasible: Tensor | None = None  # (...) bool, of the last shaped batch
+
+    def reset_stats(self) -> None:
+        """Forget the last infeasible flags and zero the count."""
+        self.infeasible_samples, self.last_infeasible = 0, None
 
     @property
     def wants_plan(self) -> bool:
@@ -276,10 +307,15 @@ class CASF(ConstraintHandler):
             if rows.checked is not None:
                 allowance, tau = _check_allowance(rows), approach_rounding(vt)
                 h = self._check_step_t(xt, ut, vt, rows, h, allowance, tau, deadline)
+            if rows.drift is not None and bool(self.last_infeasible.any()):
+                # no step keeps a sample that could not give way in time, and holding is worse: it goes on with the
+                # velocity that gets it farthest away within the limits (the relaxed give-way) for the whole step
+                h = torch.where(self.last_infeasible, dt, h)
         x_next = xt + h * ut
         if self.slide and bool((h < dt).any()) and not _past(deadline):  # slide implies the barrier schedule
             s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt, allowance, tau)
             x_next, h = x_next + s * along, h + s
+        self._advance(h)
         return x_next.T.reshape(x.shape), h.reshape(x.shape[:-1])
 
     def _slide_t(self, xt: Tensor, x_next: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
@@ -302,7 +338,8 @@ class CASF(ConstraintHandler):
         """The checked distances' losses (C, B) over a step of length h (B) that ends at x_next (D, B), and per sample (B)
         whether one ends below d − θ d⁺ (``allowance`` = θ d⁺ (C, B)): lost more than the fraction θ of its clearance, or (inside, below
         −``CHECK_DEPTH``) gone deeper than the rounding of the check and of the approach speeds (τ (B)) allow."""
-        loss = rows.checked - (self.constraints.checked_t(x_next) - self.margin)  # (C, B)
+        ends = self.constraints.checked_t(x_next, h * self.time_unit) if self.moving else self.constraints.checked_t(x_next)
+        loss = rows.checked - (ends - self.margin)  # (C, B)
         deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
         return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
 
@@ -372,7 +409,7 @@ class CASF(ConstraintHandler):
         """Batch last: xt, vt (D, B) -> the rows (distances less the margin), their terms, v's gate, ρ (R, B), c (B);
         ``prepared``: what the constraint set's ``prepare_t`` gave at xt (a robot's frames), made outside this stage."""
         rows = self.constraints.rows_t(xt) if prepared is None else self.constraints.rows_t(xt, prepared)
-        rows = _less_margin(rows, self.margin)
+        rows = _less_margin(rows, self.margin).in_time_unit(self.time_unit)
         terms = self._row_terms_t(rows)
         gate = None if vt is None else self._gate(rows, vt)
         rho, c = self._gains_t(terms, gate)
@@ -395,15 +432,38 @@ class CASF(ConstraintHandler):
         return rows, terms, gate, rho, c
 
     def _shaped_t(self, xt: Tensor, vt: Tensor) -> tuple[Tensor, ConstraintRows]:
-        """Batch last: ṽ (D, B) and the rows it was shaped by (turned towards the plan's exits when it has them)."""
-        rows, terms, _, rho, c = self._metric_t(xt, vt)
+        """Batch last: ṽ (D, B) and the rows it was shaped by: the metric's velocity (:meth:`_velocity_t`), kept in the
+        velocity limits and giving way to constraints that move (:func:`casf.shaping.give_way.give_way`)."""
+        rows, terms, gate, rho, c = self._metric_t(xt, vt)
+        ut = self._velocity_t(xt, vt, rows, terms, gate, rho, c)
+        if rows.drift is None and self.velocity_limits is None:
+            return ut, rows
+        limits = None if self.velocity_limits is None else self.velocity_limits * self.time_unit
+        ut, infeasible = give_way(ut, rows, self._blocking_t(rows, terms), limits, self.solver)
+        self.last_infeasible = infeasible
+        self.infeasible_samples += int(infeasible.sum())
+        return ut, rows
+
+    def _blocking_t(self, rows: ConstraintRows, terms: RowTerms) -> Tensor:
+        """How blocked each row is by its distance alone (R, B), as the giving way reads it: ρ̂ = w α / (q + w α) with the
+        schedule's α = α0 / d as p / q (barrier: 1/2 at d = w α0, 1 on contact; paper: w α / (1 + w α)) — the metric's own ρ
+        without a pulled-back row's rate² (a body point that the joints move slowly would be blocked only mm from
+        contact, too late for the joints to give way in time), without β and without an approach gate."""
+        p, q = normal_stiffness_ratio(rows.d, self.alpha.to(rows.d)[:, None], self.schedule)
+        push = terms.influence * p
+        return push / (q + push).clamp_min(torch.finfo(push.dtype).tiny)
+
+    def _velocity_t(self, xt: Tensor, vt: Tensor, rows: ConstraintRows, terms: RowTerms, gate: Tensor | None, rho: Tensor,
+                    c: Tensor) -> Tensor:
+        """Batch last: the metric's answer for vt (D, B) at the rows' gains — M⁻¹ v, its speed given back where asked, turned
+        towards the plan's exits when it has them."""
         ut = self._restored_t(vt, self._solve(vt, rows.n, rho, c))
         if self._exits is None:
-            return ut, rows
+            return ut
         if self._exits.points.shape[-1] != xt.shape[-1]:
             raise ValueError(f"this handler was given a plan for {self._exits.points.shape[-1]} samples, "
                              f"and is asked about {xt.shape[-1]}")
-        return toward_exit(ut, vt, xt, rows.n, terms.influence, self._exits, self.gate_width), rows
+        return toward_exit(ut, vt, xt, rows.n, terms.influence, self._exits, self.gate_width)
 
     def _restored_t(self, vt: Tensor, ut: Tensor) -> Tensor:
         """Batch last: the shaped velocity ut (D, B) with the speed the shaping took from vt (D, B) given back,

@@ -75,6 +75,7 @@ from casf.robots.robot import Robot
 from casf.shaping.casf import CASF, DEFAULTS, PerConstraint
 
 PULLBACKS = ("normal", "full")
+UNLIMITED_SPEED = 1e6  # rad/s: the box entry of a joint whose model gives no speed limit
 ESCAPE_DAMPING = 0.01  # m: λ of the end-effector's damped pseudo-inverse (escape and tracking)
 SLIDE_DAMPING = 0.1  # m/rad: ε = this² in the slide's metric W = J_eeᵀ J_ee + ε I (the hand moves least)
 PULLBACK_DEFAULTS = {"kappa": 100.0, "limit_kappa": 20.0, "barrier": {"alpha": 0.05, "beta": 0.0}, "paper": {"alpha": 20.0, "beta": 0.0}}
@@ -104,6 +105,12 @@ class PullbackCASF(CASF):
             docstring; 0: at ρ alone).
         track: τ ∈ [0, 1], the fraction of the end-effector velocity lost to the metric that the other joints
             give back (module docstring; 0: off).
+        velocity_limits: True (default) keeps every joint within ``robot.velocity_limits`` (rad/s; the handler's
+            ``time_unit`` converts them), False none, or the limits themselves (one value or one per joint).
+
+    Obstacles in motion (:class:`casf.Moving`) are seen by every body point: a pair's rate is
+    ḋ_ik = g_ikᵀ q̇ + ∂d_k/∂t(x_i), the step bound and the end-of-step checks see them where they are after the step,
+    and the arm gives way along the pulled-back normals within its joint speed limits (:class:`casf.CASF`).
     """
 
     def __init__(self, robot: Robot, fields: DistanceField | Sequence[DistanceField] | None, kappa: PerConstraint | None = None,
@@ -112,7 +119,8 @@ class PullbackCASF(CASF):
                  limit_alpha: PerConstraint | None = None, limit_beta: PerConstraint | None = None, limits: bool = True,
                  points: str = "body", inflate: bool = True, nearest: int = 48,
                  pullback: str = "normal", escape: float = 0.0, anticipate: float = 0.0, track: float = 0.0, margin: float = 0.0,
-                 gate_width: float = 0.1, tangent_floor: float = 0.25, slide: bool = False, compile: bool = False):
+                 gate_width: float = 0.1, tangent_floor: float = 0.25, slide: bool = False, velocity_limits=True,
+                 solver: str = "daqp", compile: bool = False):
         if schedule not in DEFAULTS:
             raise ValueError(f"schedule must be one of {tuple(DEFAULTS)}, got {schedule!r}")
         if pullback not in PULLBACKS:
@@ -138,7 +146,8 @@ class PullbackCASF(CASF):
             alpha=per_row(ws_alpha, 0.0, defaults["alpha"] if limit_alpha is None else limit_alpha),
             beta=per_row(0.0 if full else beta_ws, 0.0, defaults["beta"] if limit_beta is None else limit_beta),
             schedule=schedule, directional=directional, margin=margin, gate_width=gate_width,
-            tangent_floor=tangent_floor, slide=slide, compile=compile,
+            tangent_floor=tangent_floor, slide=slide, velocity_limits=joint_speeds(robot, velocity_limits), solver=solver,
+            compile=compile,
         )
         self.robot = robot
         if not escape >= 0.0:
@@ -158,11 +167,10 @@ class PullbackCASF(CASF):
         self.track = float(track)
         self.num_pair_rows = pairs
 
-    def _shaped_t(self, xt: torch.Tensor, vt: torch.Tensor):
-        """Batch last: q̇ = M⁻¹ (v + the null-space escape + the hand tracking) (Q, B) and the rows it was shaped by."""
-        rows, terms, gate, rho, c = self._metric_t(xt, vt)
+    def _velocity_t(self, xt: torch.Tensor, vt: torch.Tensor, rows, terms, gate, rho, c) -> torch.Tensor:
+        """Batch last: q̇ = M⁻¹ (v + the null-space escape + the hand tracking) (Q, B) at the rows' gains."""
         if not ((self.escape or self.track) and self.num_pair_rows):
-            return self._solve(vt, rows.n, rho, c), rows
+            return self._solve(vt, rows.n, rho, c)
         _, jac = self.robot.ee_point_and_jacobian(xt.T)  # (B, 3, Q)
         policy_v = vt
         if self.escape:
@@ -178,7 +186,7 @@ class PullbackCASF(CASF):
             vt = vt + self._track_t(policy_v, vt, jac, rows.n, rho, c)
             if self.directional:
                 rho, c = self._gains_t(terms, self._gate(rows, vt))
-        return self._solve(vt, rows.n, rho, c), rows
+        return self._solve(vt, rows.n, rho, c)
 
     def _slide_weight_t(self, xt: torch.Tensor) -> torch.Tensor:
         """W = J_eeᵀ J_ee + ε I (B, Q, Q): the slide takes the approach out where it moves the hand least (the
@@ -211,3 +219,13 @@ class PullbackCASF(CASF):
         e = torch.einsum("qjb,bj->qb", a_t, y)
         size = e.norm(dim=0)
         return e * (v.norm(dim=0) / size.clamp_min(torch.finfo(v.dtype).tiny)).clamp(max=1.0)
+
+
+def joint_speeds(robot: Robot, velocity_limits) -> torch.Tensor | None:
+    """The joint speed box of ``PullbackCASF(velocity_limits=...)``: True the robot's (None if none is finite), False/None none."""
+    if velocity_limits is True:
+        limits = robot.velocity_limits
+        return limits.clamp(max=UNLIMITED_SPEED) if bool(limits.isfinite().any()) else None
+    if velocity_limits is False or velocity_limits is None:
+        return None
+    return velocity_limits

@@ -50,10 +50,17 @@ def row_step_bounds(d: Tensor, approach: Tensor, quad: Tensor | None, theta: flo
 
 
 def approach_speeds(rows: ConstraintRows, ut: Tensor, tol: Tensor) -> Tensor:
-    """a = −rate · n·u per row (R, B) for velocities ut (D, B); 0 where |a| <= tol (B,) and on metric-only rows."""
+    """a = −rate · n·u − ∂d/∂t per row (R, B) for velocities ut (D, B): the rate at which d falls, the constraint's own
+    motion included; 0 where |a| <= tol (B,) and on metric-only rows. A moving row's tolerance also covers the rounding
+    of its drift and of the executed velocity (a state that gives way on contact moves with the constraint: a = 0
+    exactly, and ±eps of it must not stop the step)."""
     normal = -(rows.n * ut.unsqueeze(0)).sum(1)  # (R, B)
     if rows.rate is not None:
         normal = rows.rate * normal
+    if rows.drift is not None:
+        eps = ROUNDING * torch.finfo(ut.dtype).eps
+        tol = tol + eps * (rows.drift.abs() + (1.0 if rows.rate is None else rows.rate) * (ut * ut).sum(0).sqrt())
+        normal = normal - rows.drift
     approach = torch.where(normal.abs() > tol, normal, torch.zeros_like(normal))
     if rows.tangent is not None:  # metric-only rows bound nothing
         approach = torch.where(rows.tangent[:, None], torch.zeros_like(approach), approach)
@@ -67,14 +74,27 @@ def step_bound(rows: ConstraintRows, ut: Tensor, vt: Tensor, theta: float, curva
     """
     approach = approach_speeds(rows, ut, approach_rounding(vt))
     speed1 = ut.abs().sum(0)  # ‖u‖₁ (B,)
-    quad = rows.curvature * speed1 * speed1 if curvature and rows.curvature is not None else None
+    quad = _second_order(rows, speed1) if curvature else None
     if quad is not None and rows.tangent is not None:
         quad = torch.where(rows.tangent[:, None], torch.zeros_like(quad), quad)
     bound = row_step_bounds(rows.d, approach, quad, theta).amin(0)
     if rows.far is not None:
         d_far, lever = rows.far
-        bound = torch.minimum(bound, row_step_bounds(d_far, lever * speed1, lever * speed1 * speed1 if curvature else None, theta))
+        far_approach, far_quad = lever * speed1, lever * speed1 * speed1
+        if rows.far_motion is not None:  # their constraints' frames move a point by <= h W + h² s₁ ‖u‖₁
+            far_approach, far_quad = far_approach + rows.far_motion[0], far_quad + rows.far_motion[1] * speed1
+        bound = torch.minimum(bound, row_step_bounds(d_far, far_approach, far_quad if curvature else None, theta))
     return bound
+
+
+def _second_order(rows: ConstraintRows, speed1: Tensor) -> Tensor | None:
+    """The h² coefficient per row (R, B) at ‖u‖₁ = speed1 (B,): the kinematics' curvature c ‖u‖₁² plus a spinning
+    constraint's s₀ + s₁ ‖u‖₁; None where the rows have neither."""
+    quad = None if rows.curvature is None else rows.curvature * speed1 * speed1
+    if rows.sweep is not None:
+        spin = rows.sweep[0] + rows.sweep[1] * speed1
+        quad = spin if quad is None else quad + spin
+    return quad
 
 
 def project_out(normal: Tensor, ut: Tensor, basis: list[tuple[Tensor, Tensor, Tensor]],
@@ -125,7 +145,9 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     where it goes further the way u asks: a larger ⟨s u′, u⟩_W = s ‖u′‖²_W (u′ is u's W-projection),
     so a longer slide along an edge does not win by dropping most of u (a hammer's strike). The
     curvature terms are dropped: rows that have them (a robot's body points) are checked at the
-    step's end by the caller. Where h = Δt, or nothing approaches, s = 0. Shapes: ut, vt (D, B),
+    step's end by the caller. Moving constraints enter a and b with their drift (b = −∂d/∂t on A: the slide
+    takes out the robot's approach, not the obstacle's); with a spinning one there is no slide. Where h = Δt,
+    or nothing approaches, s = 0. Shapes: ut, vt (D, B),
     h, dt (B,).
     """
     tol = approach_rounding(vt)
@@ -134,7 +156,8 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
     row = row_step_bounds(rows.d, approach, None, theta).argmin(0)[None]  # (1, B): k* first, then what stops its slide
     if rows.far is not None:
         d_far, lever = rows.far
-        room_far = (theta * d_far.clamp_min(0.0) - lever * h * ut.abs().sum(0)).clamp_min(0.0)
+        far_drift = 0.0 if rows.far_motion is None else rows.far_motion[0]  # their frames' speed W (B,)
+        room_far = (theta * d_far.clamp_min(0.0) - h * (lever * ut.abs().sum(0) + far_drift)).clamp_min(0.0)
     best = None  # (s, u′, s ‖u′‖²_W) of the slide kept so far
     along, basis = ut, []
     on_plane = torch.zeros_like(approach, dtype=torch.bool)  # (R, B): the rows u′ has no approach to
@@ -142,11 +165,12 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
         normal = rows.n.gather(0, row[:, None].expand(1, rows.n.shape[1], -1))[0]  # (D, B)
         along = project_out(normal, along, basis, weight)
         on_plane = on_plane.scatter(0, row, on_plane.gather(0, row) | basis[-1][2].isfinite()[None])
-        departure = approach_speeds(rows, along, tol).masked_fill(on_plane, 0.0)  # b, 0 on the plane by construction
+        departure = approach_speeds(rows, along, tol)  # b; on the plane by construction only the constraint's own drift
+        departure = torch.where(on_plane, torch.zeros_like(departure) if rows.drift is None else -rows.drift, departure)
         bounds = row_step_bounds(room, departure, None, 1.0)  # (R, B)
         s = torch.minimum(dt - h, bounds.amin(0))
         if rows.far is not None:
-            s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0), None, 1.0))
+            s = torch.minimum(s, row_step_bounds(room_far, lever * along.abs().sum(0) + far_drift, None, 1.0))
         metric_along = along if weight is None else (weight @ along.T.unsqueeze(-1)).squeeze(-1).T  # W u′
         candidate = (s, along, s * (along * metric_along).sum(0))  # progress ⟨s u′, u⟩_W = s ‖u′‖²_W
         if best is None:  # k*'s own slide first
@@ -157,4 +181,6 @@ def slide(rows: ConstraintRows, ut: Tensor, vt: Tensor, h: Tensor, dt: Tensor, t
         row = bounds.argmin(0)[None]
     best_s, best_along, _ = best
     moving = (h < dt) & (approach > 0).any(0)
+    if rows.sweep is not None:  # a spinning constraint's second-order terms are not in the slide's first-order bound
+        moving = torch.zeros_like(moving)
     return torch.where(moving, best_s, torch.zeros_like(best_s)), best_along

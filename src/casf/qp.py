@@ -1,4 +1,4 @@
-"""The QP behind both baselines: the closest velocity satisfying linear constraints.
+"""The half-space QP behind the baselines and the giving way: the closest velocity satisfying linear constraints.
 
     u* = argmin_u ½‖u − v‖²  s.t.  n_k·u >= b_k  for every active k.
 
@@ -45,10 +45,12 @@ def check_solver(solver: str) -> str:
 
 
 def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, fast_path: bool = True,
-                       slack_weight: float = SLACK_WEIGHT) -> Tensor:
+                       slack_weight: float = SLACK_WEIGHT, limits: Tensor | None = None) -> Tensor:
     """u* for v (..., D), unit normals (..., K, D), bounds b (..., K), active (..., K) bool.
 
-    ``fast_path=False`` sends every sample with an active constraint to the solver
+    ``limits`` (D,) > 0 adds the box |u_j| <= l_j (joint speed limits), always kept: v is expected inside it
+    (the samples where it is not go to the solver), and where rows and box contradict each other the rows
+    are relaxed. ``fast_path=False`` sends every sample with an active constraint to the solver
     (the per-sample loop a user of a QP library would write). Infeasible samples get the
     slack-relaxed optimum with weight ``slack_weight`` (ρ); never an exception.
     """
@@ -61,12 +63,19 @@ def solve_halfspace_qp(v: Tensor, normals: Tensor, bounds: Tensor, active: Tenso
         single = v + (step.unsqueeze(-1) * normals).sum(-2)
         single_slack = (normals @ single.unsqueeze(-1)).squeeze(-1) - bounds
         ok = (count <= 1) & ~(active & (single_slack < -feasibility_tolerance(normals, v, bounds))).any(-1)
+        if limits is not None:
+            ok = ok & (single.abs() <= limits.to(v)).all(-1)
         u = torch.where(ok.unsqueeze(-1), single, u)
         todo = ~ok
     else:
         todo = active.any(-1)
+        if limits is not None:
+            todo = todo | (v.abs() > limits.to(v)).any(-1)
     if bool(todo.any()):
-        u[todo] = _solve_each(v[todo], normals[todo], bounds[todo], active[todo], solver, slack_weight)
+        u[todo] = _solve_each(v[todo], normals[todo], bounds[todo], active[todo], solver, slack_weight, limits)
+        if limits is not None:  # the solver's tolerance (~1e-9 relative) is not the box's: clip to it exactly
+            box = limits.to(v)
+            u = torch.maximum(torch.minimum(u, box), -box)
     return u
 
 
@@ -77,33 +86,44 @@ def constraint_slack(u: Tensor, normals: Tensor, bounds: Tensor, active: Tensor,
     return torch.where(active & (miss > feasibility_tolerance(normals, v, bounds)), miss, torch.zeros_like(miss))
 
 
-def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, slack_weight: float) -> Tensor:
-    """Per-sample solver calls: v (S, D), normals (S, K, D), bounds (S, K), active (S, K) -> (S, D)."""
+def _solve_each(v: Tensor, normals: Tensor, bounds: Tensor, active: Tensor, solver: str, slack_weight: float,
+                limits: Tensor | None = None) -> Tensor:
+    """Per-sample solver calls: v (S, D), normals (S, K, D), bounds (S, K), active (S, K), the box limits (D,) -> (S, D)."""
     v_np = v.detach().cpu().double().numpy()
     n_np = normals.detach().cpu().double().numpy()
     b_np = bounds.detach().cpu().double().numpy()
+    box = None if limits is None else limits.detach().cpu().double().numpy()
     mask = active.cpu().numpy()
     eye = np.eye(v_np.shape[-1])
     out = np.empty_like(v_np)
     for i in range(v_np.shape[0]):
         rows = mask[i]
-        u = qpsolvers.solve_qp(eye, -v_np[i], -n_np[i][rows], -b_np[i][rows], solver=solver)
-        out[i] = u if u is not None else _relaxed(v_np[i], n_np[i][rows], b_np[i][rows], solver, slack_weight)
+        if box is None:
+            u = qpsolvers.solve_qp(eye, -v_np[i], -n_np[i][rows], -b_np[i][rows], solver=solver)
+        else:
+            u = qpsolvers.solve_qp(eye, -v_np[i], -n_np[i][rows], -b_np[i][rows], lb=-box, ub=box, solver=solver)
+        out[i] = u if u is not None else _relaxed(v_np[i], n_np[i][rows], b_np[i][rows], solver, slack_weight, box)
     return torch.from_numpy(out).to(v)
 
 
-def _relaxed(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray, solver: str, slack_weight: float) -> np.ndarray:
-    """The slack-relaxed optimum u* (D,) for contradictory rows normals (m, D) u >= bounds (m,).
+def _relaxed(v: np.ndarray, normals: np.ndarray, bounds: np.ndarray, solver: str, slack_weight: float,
+             box: np.ndarray | None = None) -> np.ndarray:
+    """The slack-relaxed optimum u* (D,) for contradictory rows normals (m, D) u >= bounds (m,), inside the box |u| <= box.
 
-    Variables z = (u, δ): P = diag(I, ρ I), q = (−v, 0), rows −N u − δ <= −b. Always feasible;
-    if even this fails numerically, the least-squares compromise of the rows' bounds alone,
-    u = N⁺ b, is returned (the velocity that misses the rows least, ignoring v).
+    Variables z = (u, δ): P = diag(I, ρ I), q = (−v, 0), rows −N u − δ <= −b, the box on u alone. Always
+    feasible; if even this fails numerically, the least-squares compromise of the rows' bounds alone,
+    u = N⁺ b (clipped to the box), is returned (the velocity that misses the rows least, ignoring v).
     """
     dim, m = v.shape[0], normals.shape[0]
     p = np.diag(np.concatenate([np.ones(dim), np.full(m, slack_weight)]))
     q = np.concatenate([-v, np.zeros(m)])
     g = -np.concatenate([normals, np.eye(m)], axis=1)
-    z = qpsolvers.solve_qp(p, q, g, -bounds, solver=solver)
+    if box is None:
+        z = qpsolvers.solve_qp(p, q, g, -bounds, solver=solver)
+    else:
+        z = qpsolvers.solve_qp(p, q, g, -bounds, lb=np.concatenate([-box, np.full(m, -np.inf)]),
+                               ub=np.concatenate([box, np.full(m, np.inf)]), solver=solver)
     if z is None:
-        return np.linalg.lstsq(normals, bounds, rcond=None)[0]
+        u = np.linalg.lstsq(normals, bounds, rcond=None)[0]
+        return u if box is None else np.clip(u, -box, box)
     return z[:dim]
