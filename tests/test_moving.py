@@ -273,3 +273,28 @@ def test_velocity_limits_of_the_built_in_robots_are_the_data_sheets():
     assert Robot.load("panda").velocity_limits.tolist() == [2.175] * 4 + [2.61] * 3
     assert np.allclose(Robot.load("ur5e").velocity_limits.numpy(), np.pi)
     assert Robot.load("panda", velocity_limits=1.0).velocity_limits.tolist() == [1.0] * 7
+
+
+@given(st.integers(0, 2**31 - 1))
+@settings(max_examples=20, deadline=None)
+def test_a_stack_merges_moving_primitives_where_they_are_and_moves_them_as_each_alone(seed):
+    """Moving primitives of one class with one state each are evaluated merged, posed where they are: the distances,
+    normals and motion equal each field's own (the general path), in float32 too."""
+    g = torch.Generator().manual_seed(seed)
+    fields = [Moving(Sphere([0.1, 0.0, 0.0], 0.2)), Box([0.5, 0.0, 0.2], [0.1, 0.2, 0.1]), Moving(Box([0.0, 0.1, 0.0], [0.2, 0.1, 0.3])),
+              Sphere([0.0, 0.5, 0.0], 0.1), Moving(Capsule([0.0, 0.0, -0.2], [0.0, 0.0, 0.2], 0.1))]
+    for f in fields:
+        if f.moves:
+            f.update(position=torch.randn(3, generator=g, dtype=F64), velocity=torch.randn(3, generator=g, dtype=F64),
+                     rotation=rotation(torch.randn(3, generator=g)), angular_velocity=torch.randn(3, generator=g, dtype=F64))
+    stack = FieldStack(fields)
+    assert len(stack.fields) == 3  # spheres, boxes, the capsule
+    x = torch.randn(3, 40, generator=g, dtype=F64)
+    for dtype in (F64, torch.float32):
+        d, n, motion = stack.evaluate_t(x.to(dtype), 0.05)
+        alone = [f.evaluate_t(x, 0.05) if f.moves else (*FieldStack([f]).transposed(x), None) for f in fields]
+        assert torch.allclose(d.double(), torch.cat([a[0] for a in alone]), atol=1e-5)
+        assert torch.allclose(n.double(), torch.cat([a[1] for a in alone]), atol=1e-4)
+        for name in ("drift", "speed", "spin", "sweep"):
+            own = torch.cat([getattr(a[2], name) if a[2] is not None else torch.zeros_like(a[0]) for a in alone])
+            assert torch.allclose(getattr(motion, name).double(), own, atol=1e-4), name

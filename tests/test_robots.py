@@ -263,8 +263,8 @@ def test_past_its_deadline_the_arm_barrier_starts_no_slide_and_mujoco_sees_no_co
     q0 = elbow_starts(panda, scene, 40, seed=3)
     shaper = make_handler("casf-barrier", scene_fields(specs), robot=panda, escape=6.0, slide=True)
     checks = []
-    check_end = shaper._check_end_t
-    shaper._check_end_t = lambda *args: (checks.append(1), check_end(*args))[1]
+    check_end = shaper._ends_t
+    shaper._ends_t = lambda *args: (checks.append(1), check_end(*args))[1]
 
     class WithDeadline:
         def __init__(self, deadline):

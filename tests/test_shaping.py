@@ -463,7 +463,7 @@ def test_non_convex_fields_are_checked_at_the_end_of_the_step():
 
 def _line_search(loss, allowance: float) -> tuple[float, int]:
     """The check loop of a robot's rows on one synthetic loss ℓ(s): (the accepted step, the checks it took)."""
-    from casf.shaping.casf import _cut_step
+    from casf.shaping.checked import cut_step as _cut_step
 
     h, last, checks = torch.ones(1, dtype=F64), None, 0
     allow = torch.full((1, 1), allowance, dtype=F64)
@@ -485,8 +485,8 @@ def test_past_its_deadline_the_end_of_step_search_stops_and_holds_what_it_cannot
     x = torch.tensor([[0.0, 0.999], [0.0, 0.0]], dtype=F64)  # the second sample's whole step passes its check
     v = torch.tensor([[1.0, 0.0], [0.1, 0.0]], dtype=F64)
     checks = []
-    check_end = shaper._check_end_t
-    shaper._check_end_t = lambda *args: (checks.append(1), check_end(*args))[1]
+    check_end = shaper._ends_t
+    shaper._ends_t = lambda *args: (checks.append(1), check_end(*args))[1]
     free = shaper.euler_step(x, v, 1.0)
     searched = len(checks)
     never = shaper.euler_step(x, v, 1.0, deadline=math.inf)
@@ -524,7 +524,7 @@ def test_the_line_search_lands_near_a_small_step(a, c):
 @pytest.mark.parametrize("a, c, expected", [(-1.0, 50.0, 0.9 * 1.0 / 50.0), (1e-3, 50.0, 0.0), (0.5, 0.0, 0.0)])
 def test_a_row_without_clearance_is_bisected_once_then_fitted(a, c, expected):
     """Allowance 0 (on or inside): the first failure halves; the second fits ℓ = a s + c s² and steps to −a/c or gives up (0)."""
-    from casf.shaping.casf import _cut_step
+    from casf.shaping.checked import cut_step as _cut_step
 
     zero = torch.zeros(1, 1, dtype=F64)
     h0 = torch.tensor([0.4], dtype=F64)

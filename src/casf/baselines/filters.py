@@ -6,7 +6,8 @@ and in the bound b_k. Rows with a rate (pulled back from a robot's body points,
 ḋ = rate · n·u) enter with their distance divided by the rate. Constraints in motion
 (:class:`casf.Moving`, ḋ = rate · n·u + ∂d/∂t) enter with their drift: the time-varying CBF
 n·u >= −γ d − ∂d/∂t (Dai et al. 2023; Chi and Calinon 2024), and the projection keeps ḋ >= 0.
-``velocity_limits`` (per second, one value or one per axis) adds the box |u_j| <= l_j to the QP. Where the rows contradict each other the slack-relaxed
+``velocity_limits`` (per second, one value or one per axis) adds the box |u_j| <= l_j to the QP.
+Where the rows contradict each other the slack-relaxed
 optimum is returned instead (never an exception), and the slack of the last call
 is kept in ``last_slack`` (..., K) — zero where every row holds — with a running
 count of relaxed samples in ``relaxed_samples`` (reset with :meth:`reset_stats`).

@@ -43,7 +43,8 @@ METHODS = ("none", "casf-barrier-static", "casf-barrier", "casf-directional", "c
 DT = 0.02  # s, the control period
 MARGIN = 0.02  # m kept by the shaped commands (the arm trails them under physics)
 MAX_SUBSTEPS = 10  # the barrier's sub-steps per control period
-GOAL_TOLERANCE = 0.05  # rad (max over joints): at the goal
+GOAL_TOLERANCE = 0.02  # m between the hand and where the nominal motion puts it at its end: at the goal (the hand, not every
+# joint: under this computed-torque law the UR5e's last wrist joint lags by up to 0.5 rad on its friction, with the hand in place)
 HORIZONS = (0.1, 0.3, 0.6)  # s: the oracle's look-ahead restarts
 ORACLE_GAMMA = 10.0
 ORACLE_MARGIN = 0.01  # m the oracle's QP keeps (its witness must stay clear by MuJoCo, > 0)
@@ -65,6 +66,7 @@ def run_moving_episode(robot: Robot, episode: MovingEpisode, method: str) -> dic
     sim.reset(episode.q_start)
     handler, obstacle, told = episode_handler(method, episode, robot)
     steps = int(round(episode.seconds / DT))
+    goal = robot.ee_point(torch.as_tensor(episode.q_goal)[None])[0].numpy()
     clearance, ticks, reached = [], [], None
     for k in range(steps):
         t = k * DT
@@ -81,15 +83,24 @@ def run_moving_episode(robot: Robot, episode: MovingEpisode, method: str) -> dic
         sim.command(command)
         sim.step()
         clearance.append(sim.period_clearance())
-        if reached is None and np.abs(sim.q() - episode.q_goal).max() < GOAL_TOLERANCE:
+        if reached is None and np.linalg.norm(sim.ee() - goal) < GOAL_TOLERANCE:
             reached = (k + 1) * DT
     infeasible = 0 if handler is None else getattr(handler, "infeasible_samples", getattr(handler, "relaxed_samples", 0))
-    at_goal = bool(np.abs(sim.q() - episode.q_goal).max() < GOAL_TOLERANCE)
+    at_goal = bool(np.linalg.norm(sim.ee() - goal) < GOAL_TOLERANCE)
     tick_ms = 1000.0 * np.array(ticks)
+    unstable = int(sim.data.warning[mujoco_bad_acceleration()].number)  # MuJoCo reset the physics (a deep, fast contact)
     return {"seed": episode.seed, "min_clearance": float(min(clearance)), "collision": bool(min(clearance) < 0.0),
             "success": at_goal, "time_to_goal": reached if at_goal else None, "infeasible_ticks": int(infeasible),
+            "physics_resets": unstable,
             "tick_ms_mean": float(tick_ms.mean()), "tick_ms_p99": float(np.percentile(tick_ms, 99)),
             "tick_ms_max": float(tick_ms.max())}
+
+
+def mujoco_bad_acceleration() -> int:
+    """The index of MuJoCo's warning counter for a non-finite acceleration (after which it resets the state)."""
+    import mujoco
+
+    return int(mujoco.mjtWarning.mjWARN_BADQACC)
 
 
 class Judge:
@@ -196,6 +207,7 @@ def summarise(robot: Robot, speed: float, method: str, results: list[dict], avoi
             "time_to_goal": float(np.mean(times)) if times else None,
             "min_clearance": float(min(r["min_clearance"] for r in results)),
             "infeasible_ticks": int(sum(r["infeasible_ticks"] for r in results)),
+            "physics_resets": int(sum(r["physics_resets"] > 0 for r in results)),
             "tick_ms_mean": float(np.mean([r["tick_ms_mean"] for r in results])),
             "tick_ms_p99": float(np.percentile([r["tick_ms_p99"] for r in results], 50)),
             "tick_ms_max": float(max(r["tick_ms_max"] for r in results)),
@@ -211,7 +223,8 @@ def format_table(rows: list[dict]) -> str:
     for r in rows:
         ttg = "–" if r["time_to_goal"] is None else f"{r['time_to_goal']:.2f}"
         lines.append(f"| {r['robot']} | {r['speed']:g} | {r['method']} | {r['episodes']} | {r['collisions']} | "
-                     f"{r['collisions_avoidable']} of {r['avoidable']} | {r['collisions_unavoidable']} of {r['episodes'] - r['avoidable']} | "
+                     f"{r['collisions_avoidable']} of {r['avoidable']} | "
+                     f"{r['collisions_unavoidable']} of {r['episodes'] - r['avoidable']} | "
                      f"{r['success_rate']:.2f} | {ttg} | {1000 * r['min_clearance']:.1f} | {r['infeasible_ticks']} | "
                      f"{r['tick_ms_mean']:.2f} / {r['tick_ms_p99']:.2f} |")
     return "\n".join(lines)

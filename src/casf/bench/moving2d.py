@@ -178,7 +178,8 @@ def run_crossing(shape: LasaShape, policy, protocol: LasaProtocol, scene: Crossi
                      "speed": float(np.linalg.norm(scene.velocity)), "method": method,
                      "mpd": float(depth.max()), "penetrated": int((depth.max(axis=0) > 0).sum()), "starts": int(path.shape[1]),
                      "min_clearance": float(clear.min()), "success": float(np.mean(at_goal & (depth.max(axis=0) == 0))),
-                     "reached": float(np.mean(at_goal)), "masked_frechet": float(np.nanmean(frechet)) if not np.isnan(frechet).all() else float("nan"),
+                     "reached": float(np.mean(at_goal)),
+                     "masked_frechet": float(np.nanmean(frechet)) if not np.isnan(frechet).all() else float("nan"),
                      "infeasible_ticks": int(infeasible), "step_ms": 1000.0 * seconds / steps, **still})
     return rows, paths
 

@@ -127,17 +127,18 @@ def run_speed(
 
 ARM_METHODS = ("casf-barrier", "casf-barrier-compiled", "casf-directional", "ee-casf", "cbf")
 ARM_BATCHES = (1, 64, 1024)
+MOVING_REACH = (0.15, 0.30)  # m from a body point to a moving obstacle's centre: near the arm, not on it
 
 
-def arm_scene(robot, obstacles: int, seed: int) -> list[dict]:
-    """``obstacles`` spheres, boxes and cylinders (in turn) 5–20 cm from random body points of the home pose."""
+def arm_scene(robot, obstacles: int, seed: int, reach: tuple[float, float] = (0.05, 0.20)) -> list[dict]:
+    """``obstacles`` spheres, boxes and cylinders (in turn) centred ``reach`` (5–20 cm) from random body points of the home pose."""
     g = torch.Generator().manual_seed(seed)
     points = robot.body_points(robot.home[None])[0]
     specs = []
     for i in range(obstacles):
         centre = points[torch.randint(len(points), (1,), generator=g)][0]
         centre = (centre + torch.nn.functional.normalize(torch.randn(3, generator=g, dtype=torch.float64), dim=0)
-                  * (0.05 + 0.15 * torch.rand(1, generator=g, dtype=torch.float64))).tolist()
+                  * (reach[0] + (reach[1] - reach[0]) * torch.rand(1, generator=g, dtype=torch.float64))).tolist()
         specs.append([{"type": "sphere", "center": centre, "radius": 0.05},
                       {"type": "box", "center": centre, "half_extents": [0.04, 0.05, 0.06]},
                       {"type": "cylinder", "center": centre, "axis": [0.0, 0.0, 1.0], "radius": 0.03, "half_height": 0.1}][i % 3])
@@ -186,6 +187,77 @@ def run_arm_speed(robots: Iterable[str] = ("panda",), obstacles: int = 8, batche
                 if progress:
                     progress(f"{method:>17} {name} B={batch:<6} {row['us_per_call']:10.1f} us/call {row['ns_per_sample']:10.1f} ns/sample")
     return rows
+
+
+def run_moving_speed(robots: Iterable[str] = ("panda",), obstacles: int = 8, speed: float = 0.5, dt: float = 0.02,
+                     dtype: torch.dtype = torch.float64, min_time: float = 1.0, seed: int = 0,
+                     progress: Callable[[str], None] | None = None) -> list[dict]:
+    """Rows of one control tick at batch 1 — the whole-body barrier's ``euler_step`` over ``dt`` — for the still world
+    (``static``: today's fields, ``MOVING_REACH`` from the arm) and for every obstacle a :class:`casf.Moving` moving at
+    ``speed`` m/s in a random direction, its ``update`` part of the tick (``moving``: the relative barrier, giving way
+    where one comes close), eager and compiled. The two
+    worlds' ticks alternate, one call each, for ``min_time`` seconds (the machine's load falls on both alike), medians
+    reported; q alternates too, so no memo answers. ``ratio`` is moving over static."""
+    from casf.fields import Moving
+    from casf.methods import make_handler
+    from casf.robots import Robot
+    from casf.robots.scene import scene_fields
+
+    require_number(min_time, "min_time", positive=True)
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for name in robots:
+        robot = Robot.load(name)
+        specs = arm_scene(robot, obstacles, seed, MOVING_REACH)
+        q = (robot.home + 0.05 * torch.randn(1, robot.dof, generator=g, dtype=torch.float64)).to(dtype)
+        v = torch.nn.functional.normalize(torch.randn(1, robot.dof, generator=g, dtype=torch.float64), dim=-1).to(dtype)
+        configurations, calls = (q, q + 1e-3), itertools.count()
+        for compiled in (False, True):
+            torch._dynamo.reset()
+            ticks = {}
+            for world in ("static", "moving"):
+                fields = [Moving(f) for f in scene_fields(specs)] if world == "moving" else scene_fields(specs)
+                towards = [torch.nn.functional.normalize(torch.randn(3, generator=torch.Generator().manual_seed(seed + i),
+                                                                     dtype=torch.float64), dim=0) * speed for i in range(len(specs))]
+                handler = make_handler("casf-barrier", fields, robot=robot, compile=compiled).to(dtype=dtype)
+                zero = torch.zeros(3, dtype=torch.float64)
+
+                def tick(fields=fields, towards=towards, handler=handler, world=world):
+                    if world == "moving":  # a tracker's update, part of the tick
+                        for f, u in zip(fields, towards):
+                            f.update(position=zero, velocity=u)
+                    return handler.euler_step(configurations[next(calls) % 2], v, dt)
+
+                ticks[world] = tick
+            samples = {world: [] for world in ticks}
+            with torch.no_grad():
+                for tick in ticks.values():  # warm-up (compilation)
+                    tick(), tick()
+                began = time.perf_counter()
+                while time.perf_counter() - began < min_time or len(samples["static"]) < 5:
+                    for world, tick in ticks.items():
+                        t0 = time.perf_counter()
+                        tick()
+                        samples[world].append(time.perf_counter() - t0)
+            median = {world: statistics.median(x) for world, x in samples.items()}
+            method = "casf-barrier" + ("-compiled" if compiled else "")
+            for world in ticks:
+                rows.append({"method": method, "world": world, "robot": name, "obstacles": obstacles, "batch": 1,
+                             "us_per_tick": median[world] * 1e6, "ticks": len(samples[world]),
+                             "ratio": median["moving"] / median["static"]})
+            if progress:
+                progress(f"{method:>22} {name}: static {median['static'] * 1e6:8.1f} us, moving {median['moving'] * 1e6:8.1f} us "
+                         f"per tick (x{median['moving'] / median['static']:.2f})")
+    return rows
+
+
+def format_moving_table(rows: list[dict]) -> str:
+    """The tick rows, one line per (robot, method): static and moving µs per tick, and their ratio."""
+    lines = [f"{'method':>22} {'robot':>6} {'static us':>10} {'moving us':>10} {'ratio':>6}"]
+    for static, moving in zip(rows[::2], rows[1::2]):
+        lines.append(f"{static['method']:>22} {static['robot']:>6} {static['us_per_tick']:>10.1f} {moving['us_per_tick']:>10.1f} "
+                     f"{moving['ratio']:>6.2f}")
+    return "\n".join(lines)
 
 
 def format_arm_table(rows: list[dict]) -> str:

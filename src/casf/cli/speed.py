@@ -43,6 +43,15 @@ def cmd_bench_speed(args: argparse.Namespace) -> None:
     elif args.arm_only:
         raise ValueError("--arm-only measures the arm step only: name the robots with --robots")
     dtype = getattr(torch, args.dtype)
+    if args.moving:  # the moving world's tick against the still world's, and nothing else
+        from casf.bench.speed import format_moving_table, run_moving_speed
+
+        rows = run_moving_speed(robots=robots or ["panda"], obstacles=args.obstacles, min_time=max(args.min_time, 1.0),
+                                seed=args.seed, progress=progress)
+        print(format_moving_table(rows))
+        if args.json:
+            print(f"wrote {write_report(args.json, rows, command=args.command_line, seed=args.seed, device=args.device)}")
+        return
     rows = [] if args.arm_only else run_speed(
         dims=dims, constraints=constraints, batches=batches, device=args.device, dtype=dtype, compile=args.compile,
         min_time=args.min_time, seed=args.seed, progress=progress,
@@ -91,6 +100,8 @@ def register(commands: Commands) -> None:
     speed.add_argument("--obstacles", type=int, default=8, help="workspace obstacles in the arm rows")
     speed.add_argument("--arm-batches", default="1,64,1024")
     speed.add_argument("--arm-only", action="store_true", help="only the arm rows")
+    speed.add_argument("--moving", action="store_true", help="only the moving world's control tick (obstacles wrapped in Moving, "
+                                                             "coming at the arm) against the still world's, eager and compiled")
     speed.add_argument("--seed", type=int, default=0)
     speed.add_argument("--verbose", "-v", action="store_true", help="print each row as it is measured")
     speed.set_defaults(func=cmd_bench_speed)

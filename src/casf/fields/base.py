@@ -54,6 +54,14 @@ class ConstraintRows(NamedTuple):
     sweep: Tensor | None = None
     far_motion: Tensor | None = None
 
+    def less(self, margin: float) -> ConstraintRows:
+        """The rows with every distance (rows, checked, far) reduced by ``margin``: a clearance to keep."""
+        if not margin:
+            return self
+        far = None if self.far is None else torch.stack([self.far[0] - margin, self.far[1]])
+        checked = None if self.checked is None else self.checked - margin
+        return self._replace(d=self.d - margin, checked=checked, far=far)
+
     def in_time_unit(self, seconds: float) -> ConstraintRows:
         """The rows for a handler whose time unit is ``seconds`` (its dt and velocities per that unit; the fields'
         motion is per second): drift and W scale by it, the second-order terms s₀ by its square and s₁ by it."""

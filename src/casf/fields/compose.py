@@ -16,6 +16,7 @@ import torch
 from torch import Tensor, nn
 
 from casf.fields.base import ConstraintRows, DistanceField, Motion, nearest_component
+from casf.fields.moving import rigid_motion
 from casf.fields.primitives import HalfSpace, Primitive, concatenate
 
 
@@ -41,7 +42,9 @@ class FieldStack(nn.Module):
     evaluation per class; the components come back in the order of the list. The merged
     copy is made again whenever a member's tensors change (moved in place or replaced), so
     moving one sphere of several is seen at the next evaluation. Fields in motion
-    (:class:`casf.fields.Moving`) also give each component's :class:`casf.fields.Motion`.
+    (:class:`casf.fields.Moving`) also give each component's :class:`casf.fields.Motion`; a moving primitive with
+    one state joins its class's merge where it is now (:meth:`casf.fields.Moving.pose_primitive`), the others
+    evaluate themselves.
     """
 
     def __init__(self, fields: DistanceField | Sequence[DistanceField]):
@@ -58,13 +61,13 @@ class FieldStack(nn.Module):
         self.register_buffer("convex", torch.tensor(convexity, dtype=torch.bool)[self.order], persistent=False)  # (K,)
         self.all_convex = all(convexity)
         self.moving = [f for f in items if f.moves]  # also registered, as members
-        self._merged_key = None
-        self._merged = self._current()
+        self._still_key, self._still = None, {}
+        self._current()  # the still merges, made outside any compiled graph
 
     @property
     def fields(self) -> list[DistanceField]:
         """The fields evaluated: the members, with the primitives of one class merged into one."""
-        return self._current()
+        return [field for field, _ in self._current()]
 
     @property
     def rotates(self) -> bool:
@@ -73,28 +76,31 @@ class FieldStack(nn.Module):
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """Distances (..., K) and unit normals (..., K, D) of every component (no input checks)."""
-        return self._stack([f._components(x) for f in self._current()], axis=-1)
+        return self._stack([f._components(x) for f, _ in self._current()], axis=-1)
 
     def transposed(self, xt: Tensor) -> tuple[Tensor, Tensor]:
         """Batch last: xt (D, B) -> distances (K, B), unit normals (K, D, B)."""
-        return self._stack([f._components_t(xt) for f in self._current()], axis=0)
+        return self.evaluate_t(xt)[:2]
 
-    def evaluate_t(self, xt: Tensor, ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Motion | None]:
+    def evaluate_t(self, xt: Tensor, ahead: Tensor | float | None = None, motion: bool = True) -> tuple[Tensor, Tensor, Motion | None]:
         """Batch last, fields in motion at their pose after ``ahead`` more (a number or one per sample): xt (D, B) ->
-        distances (K, B), unit normals (K, D, B) and every component's :class:`Motion` (K, B) (None if nothing moves)."""
-        if not self.moving:
-            return (*self.transposed(xt), None)
+        distances (K, B), unit normals (K, D, B) and every component's :class:`Motion` (K, B) (None if nothing moves, or
+        without ``motion``)."""
         parts, motions = [], []
-        for f in self._current():
-            if f.moves:
-                d, g, m = f.evaluate_t(xt, ahead)
+        for field, frames in self._current(ahead):
+            if field.moves:
+                d, g, m = field.evaluate_t(xt, ahead, motion)
             else:
-                (d, g), m = f._components_t(xt), None
+                (d, g), m = field._components_t(xt), None
+                if frames is not None and motion:
+                    origin, velocity, spin = (None if t is None else t.to(xt)[:, :, None] for t in frames)
+                    m = rigid_motion(g, xt[None] - origin, velocity, spin)
             parts.append((d, g))
             motions.append(m)
         d, n = self._stack(parts, axis=0)
-        zeros = torch.zeros_like(d[:0])
-        fields = [torch.cat([zeros.new_zeros(p[0].shape) if m is None else getattr(m, name) for p, m in zip(parts, motions)])
+        if not (self.moving and motion):
+            return d, n, None
+        fields = [torch.cat([p[0].new_zeros(p[0].shape) if m is None else getattr(m, name) for p, m in zip(parts, motions)])
                   for name in Motion._fields]
         if self.reordered:
             fields = [f.index_select(0, self.order) for f in fields]
@@ -111,26 +117,37 @@ class FieldStack(nn.Module):
 
     def checked_t(self, xt: Tensor, ahead: Tensor | float | None = None) -> Tensor:
         """The distances of the non-convex components at xt (D, B) -> (C, B); fields in motion at their pose ``ahead``."""
-        return self.evaluate_t(xt, ahead)[0][~self.convex]
+        return self.evaluate_t(xt, ahead, motion=False)[0][~self.convex]
 
     def advance(self, elapsed: Tensor | float) -> None:
         """Move the clocks of the fields in motion on by ``elapsed`` (a number or one per sample)."""
         for f in self.moving:
             f.advance(elapsed)
 
-    def _current(self) -> list[DistanceField]:
-        """The members with the primitives of one class merged, merged again where a member's tensors changed (their
-        identity or version: moved in place or replaced); under torch.compile the merge the graph was traced with."""
-        if len(self._groups) == len(self.members):
-            return list(self.members)
-        if torch.compiler.is_compiling():
-            return self._merged
-        tensors = [t for g in self._groups if len(g) > 1 for i in g for t in self.members[i].buffers()]
-        key = None if any(t.is_inference() for t in tensors) else tuple((id(t), t._version) for t in tensors)  # no counter: merge again
-        if key is None or key != self._merged_key:
-            self._merged = [self.members[g[0]] if len(g) == 1 else concatenate([self.members[i] for i in g]) for g in self._groups]
-            self._merged_key = key
-        return self._merged
+    def _current(self, ahead: Tensor | float | None = None) -> list[tuple[DistanceField, tuple | None]]:
+        """What to evaluate, per group in order: (field, frames). A still group: its members merged (merged again where a
+        member's tensors changed: their identity or version; under torch.compile the merge the graph was traced with),
+        frames None. A group with members in motion: each where it is after ``ahead`` (``Moving.pose_primitive``), merged,
+        with the frames' origins, velocities and spins per component (K, D), (K, D), (K, 3) or None — or, where one of
+        them has no single pose, every member on its own (a Moving evaluates its own motion)."""
+        compiling = torch.compiler.is_compiling()
+        still = [gi for gi, g in enumerate(self._groups) if len(g) > 1 and not any(self.members[i].moves for i in g)]
+        if still and not compiling:
+            tensors = [t for gi in still for i in self._groups[gi] for t in self.members[i].buffers()]
+            key = None if any(t.is_inference() for t in tensors) else tuple((id(t), t._version) for t in tensors)  # no counter: merge again
+            if key is None or key != self._still_key:
+                self._still = {gi: concatenate([self.members[i] for i in self._groups[gi]]) for gi in still}
+                self._still_key = key
+        parts = []
+        for gi, g in enumerate(self._groups):
+            members = [self.members[i] for i in g]
+            if gi in self._still:
+                parts.append((self._still[gi], None))
+            elif not any(m.moves for m in members):
+                parts.append((members[0], None))
+            else:
+                parts.extend(_posed(members, ahead))
+        return parts
 
     def _stack(self, parts: list[tuple[Tensor, Tensor]], axis: int) -> tuple[Tensor, Tensor]:
         """Concatenate components along ``axis`` of d (the component axis); normalise non-unit gradients."""
@@ -147,12 +164,35 @@ class FieldStack(nn.Module):
         return d, g
 
 
+def _posed(members: list[DistanceField], ahead: Tensor | float | None) -> list[tuple[DistanceField, tuple | None]]:
+    """A merge group with members in motion as parts: one merged primitive where every moving member has one pose, with
+    the frames of its components (still members: at rest at the origin); else every member alone."""
+    posed = [m.pose_primitive(ahead) if m.moves else None for m in members]
+    if any(m.moves and p is None for m, p in zip(members, posed)):
+        return [(m, None) for m in members]
+    shapes, origins, velocities, spins = [], [], [], []
+    for m, p in zip(members, posed):
+        field, origin, velocity, spin = (m, None, None, None) if p is None else p
+        k, like = m.num_components, (field.params and getattr(field, field.params[0]))
+        zero = torch.zeros(m.dim, dtype=like.dtype, device=like.device)
+        shapes.append(field)
+        origins.append((zero if origin is None else origin).expand(k, m.dim))
+        velocities.append((zero if velocity is None else velocity).expand(k, m.dim))
+        spins.append(None if spin is None else spin.expand(k, 3))
+    spin = None
+    if any(s is not None for s in spins):
+        spin = torch.cat([torch.zeros(o.shape[0], 3, dtype=o.dtype, device=o.device) if s is None else s for s, o in zip(spins, origins)])
+    merged = shapes[0] if len(shapes) == 1 else concatenate(shapes)
+    return [(merged, (torch.cat(origins), torch.cat(velocities), spin))]
+
+
 def _group_by_class(items: list[DistanceField]) -> tuple[list[list[int]], list[int]]:
-    """Primitives grouped by class (in order of first appearance), other fields alone; and for every
-    component of the original list its index among the merged groups' components."""
+    """Primitives grouped by class (in order of first appearance) — a moving primitive with its wrapped shape's class —,
+    other fields alone; and for every component of the original list its index among the merged groups' components."""
     groups: list[list[int]] = []
     for i, f in enumerate(items):
-        home = next((g for g in groups if isinstance(f, Primitive) and type(items[g[0]]) is type(f) and f.dim == items[g[0]].dim), None)
+        kind = _merge_class(f)
+        home = next((g for g in groups if kind is not None and _merge_class(items[g[0]]) is kind and f.dim == items[g[0]].dim), None)
         if home is None:
             groups.append([i])
         else:
@@ -166,6 +206,12 @@ def _group_by_class(items: list[DistanceField]) -> tuple[list[list[int]], list[i
                 count += 1
     order = [merged_index[(i, c)] for i, f in enumerate(items) for c in range(f.num_components)]
     return groups, order
+
+
+def _merge_class(field: DistanceField) -> type | None:
+    """The primitive class a field merges with: its own, a Moving primitive's wrapped shape's, None for the others."""
+    shape = field.field if field.moves else field
+    return type(shape) if isinstance(shape, Primitive) else None
 
 
 def _still_members(fields: Sequence[DistanceField], name: str) -> list[DistanceField]:

@@ -32,6 +32,7 @@ from torch import Tensor
 
 from casf.checks import as_parameter, check_points, require_number
 from casf.fields.base import DistanceField, Motion
+from casf.fields.primitives import Primitive
 
 ORTHONORMAL_TOLERANCE = 1e-6  # ‖RᵀR − I‖_max and |det R − 1| a rotation may miss by
 
@@ -98,14 +99,14 @@ class Moving(DistanceField):
             raise ValueError(f"angular_velocity is for 3-D fields; this field is {dim}-D")
         w = None if angular_velocity is None else _state(angular_velocity, "angular_velocity", (3,))
         _sample_count([t for t in (p, v, r, w) if t is not None])
-        self.position, self.velocity, self.rotation, self.angular_velocity = p, v, r, w
-        self.clock = torch.zeros(1, dtype=torch.float64)
+        # the registered buffers replaced directly (nn.Module's __setattr__ costs ~10 us a name, at every control tick)
+        self._buffers.update(position=p, velocity=v, rotation=r, angular_velocity=w, clock=torch.zeros(1, dtype=torch.float64))
         self.rotates = w is not None and bool((w != 0).any())
 
     def advance(self, elapsed: Tensor | float) -> None:
         """Move the clock on by ``elapsed`` seconds (a number, or one per sample (B,)): the frame moves on with its twist."""
         h = torch.as_tensor(elapsed, dtype=torch.float64).detach().reshape(-1).to(self.clock.device)
-        self.clock = self.clock + h
+        self._buffers["clock"] = self.clock + h
 
     def time_derivative(self, x: Tensor) -> Tensor:
         """∂d/∂t at fixed x (..., D) -> (...): the nearest component's −∇d · u(x) (−U ‖∇d‖ for a speed bound)."""
@@ -114,9 +115,10 @@ class Moving(DistanceField):
         nearest = d.argmin(0, keepdim=True)
         return motion.drift.gather(0, nearest)[0].reshape(x.shape[:-1])
 
-    def evaluate_t(self, xt: Tensor, ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Motion]:
+    def evaluate_t(self, xt: Tensor, ahead: Tensor | float | None = None, motion: bool = True) -> tuple[Tensor, Tensor, Motion | None]:
         """Batch last, at the pose the clock (plus ``ahead``: a number or one per sample) says:
-        xt (D, C) -> distances (K, C), gradients (K, D, C) and the :class:`casf.fields.Motion` of every component."""
+        xt (D, C) -> distances (K, C), gradients (K, D, C) and the :class:`casf.fields.Motion` of every component
+        (None without ``motion``: an end-of-step check reads the distances alone)."""
         like = xt
         dim, columns = xt.shape
         tau = self.clock.to(like)
@@ -138,26 +140,33 @@ class Moving(DistanceField):
         k = d.shape[0]
         if rot is not None:
             g = torch.einsum("sde,keis->kdis", rot, g.reshape(k, dim, -1, slots)).reshape(k, dim, columns)  # R ∇d₀
-        zeros = torch.zeros_like(d)
         if self.speed_bound is not None:
             bound = self.speed_bound
+            zeros = torch.zeros_like(d)
             d = d - bound * tau.repeat(columns // slots)[None]
-            return d, g, Motion(-bound * g.norm(dim=1), torch.full_like(d, bound), zeros, zeros)
-        speed = v.norm(dim=-1)[None, :]  # (1, S): ‖v‖
-        velocity = v.T[:, None, :]  # (D, 1, S)
-        if w is not None:
-            spin = w.norm(dim=-1)[None, None, :]  # (1, 1, S)
-            reach = rel.norm(dim=0, keepdim=True)  # (1, C/S, S): ‖x − p‖
-            velocity = velocity + torch.linalg.cross(w.T[:, None, :].expand_as(rel), rel, dim=0)
-            spin_c = spin.expand_as(reach).reshape(1, columns).expand(k, -1)
-            sweep = (spin * (0.5 * spin * reach + speed[:, None, :])).reshape(1, columns).expand(k, -1)
-            speed_c = (speed[:, None, :] + spin * reach).reshape(1, columns).expand(k, -1)
-        else:
-            spin_c = sweep = zeros
-            speed_c = speed.expand(columns // slots, -1).reshape(1, columns).expand(k, -1)
-        u = velocity.expand_as(rel).reshape(dim, columns)  # (D, C)
-        drift = -(g * u[None]).sum(1)  # (K, C)
-        return d, g, Motion(drift, speed_c, spin_c, sweep)
+            return d, g, Motion(-bound * g.norm(dim=1), torch.full_like(d, bound), zeros, zeros) if motion else None
+        if not motion:
+            return d, g, None
+
+        def per_column(t: Tensor) -> Tensor:  # (E, S) per sample -> (1, E, C)
+            return t.T[:, None, :].expand(t.shape[1], columns // slots, slots).reshape(1, t.shape[1], columns)
+
+        return d, g, rigid_motion(g, rel.reshape(1, dim, columns), per_column(v), None if w is None else per_column(w))
+
+    def pose_primitive(self, ahead: Tensor | float | None = None) -> tuple | None:
+        """Where a primitive field is now, as a primitive (:meth:`casf.fields.Primitive.moved`), with the frame's origin
+        (D,), velocity (D,) and spin (3,) or None — or None where that does not describe it (another field, a speed
+        bound, a state or a clock per sample, a look ``ahead`` per sample). A field stack then evaluates it merged with
+        the other primitives of its class (:class:`casf.fields.FieldStack`)."""
+        ahead_one = ahead is None or torch.as_tensor(ahead).numel() == 1
+        single = all(t is None or t.shape[0] == 1 for t in (self.position, self.velocity, self.rotation, self.angular_velocity))
+        if not (isinstance(self.field, Primitive) and self.speed_bound is None and self.clock.numel() == 1 and single and ahead_one):
+            return None
+        tau = self.clock[0] + (0.0 if ahead is None else torch.as_tensor(ahead, dtype=torch.float64).reshape(()))
+        w = self.angular_velocity[0] if self.rotates else None
+        rot = _spun(None if self.rotation is None else self.rotation, None if w is None else w[None], tau[None])
+        origin = self.position[0] + tau * self.velocity[0]
+        return self.field.moved(None if rot is None else rot[0], origin), origin, self.velocity[0], w
 
     def _components_t(self, xt: Tensor) -> tuple[Tensor, Tensor]:
         d, g, _ = self.evaluate_t(xt)
@@ -213,3 +222,22 @@ def _spun(r: Tensor | None, w: Tensor | None, tau: Tensor) -> Tensor | None:
     eye = torch.eye(3, dtype=a.dtype, device=a.device)
     e = eye + torch.sinc(theta / torch.pi) * skew + 0.5 * torch.sinc(theta / (2 * torch.pi)).square() * (skew @ skew)
     return e if r is None else e @ r
+
+
+def rigid_motion(g: Tensor, rel: Tensor, velocity: Tensor, spin: Tensor | None) -> Motion:
+    """The :class:`casf.fields.Motion` (K, C) of components with gradients g (K, D, C) at points x whose offsets from their
+    frames' origins are rel = x − p (K or 1, D, C), the frames moving at ``velocity`` v and spinning at ``spin`` ω (K or 1, D
+    or 3, C or 1): ∂d/∂t = −∇d · (v + ω × (x − p)), W = ‖v‖ + ‖ω‖ ‖x − p‖, ‖ω‖ and ‖ω‖ (‖ω‖ ‖x − p‖ / 2 + ‖v‖)."""
+    k, columns = g.shape[0], g.shape[-1]
+    linear = velocity.norm(dim=1)  # (K|1, C|1)
+    u = velocity if spin is None else velocity + torch.linalg.cross(spin.expand_as(rel), rel, dim=1)
+    drift = -(g * u).sum(1)  # (K, C)
+
+    def full(t: Tensor) -> Tensor:
+        return t.expand(k, columns)
+
+    if spin is None:
+        zeros = torch.zeros_like(drift)
+        return Motion(drift, full(linear), zeros, zeros)
+    turn, reach = spin.norm(dim=1), rel.norm(dim=1)
+    return Motion(drift, full(linear + turn * reach), full(turn), full(turn * (0.5 * turn * reach + linear)))

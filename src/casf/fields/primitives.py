@@ -9,6 +9,7 @@ deterministic unit vector, never NaN.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 
 import torch
@@ -27,8 +28,26 @@ class Primitive(DistanceField):
     """
 
     params: tuple[str, ...] = ()
+    # how each parameter moves with the shapes' frame x -> R x + p: "point" (R c + p), "direction" (R a), "frame"
+    # (R M, a rotation), "size" (unchanged); a class whose parameters move otherwise overrides :meth:`moved`
+    motion: dict[str, str] = {}
     unit_gradient = True
     convex = True  # exact SDFs of convex shapes (and affine half-spaces)
+
+    def moved(self, rotation: Tensor | None, offset: Tensor) -> Primitive:
+        """The same shapes carried by the rigid motion x -> R x + p (rotation (D, D) or None for I, offset (D,)), as a new
+        primitive of this class: where a :class:`casf.Moving` frame has them now, evaluated without moving the points."""
+        moved = {}
+        for name in self.params:
+            value, kind = getattr(self, name), self.motion[name]
+            if kind == "point":
+                value = (value if rotation is None else value @ rotation.mT) + offset
+            elif kind == "direction" and rotation is not None:
+                value = value @ rotation.mT
+            elif kind == "frame" and rotation is not None:
+                value = rotation @ value
+            moved[name] = value
+        return _primitive_like(self, moved)
 
     def _set_params(self, **tensors: Tensor) -> None:
         counts = {name: t.shape[0] for name, t in tensors.items()}
@@ -50,10 +69,18 @@ def concatenate(fields: Sequence[Primitive]) -> Primitive:
     cls = type(fields[0])
     if any(type(f) is not cls or f.dim != fields[0].dim for f in fields):
         raise ValueError("concatenate needs fields of one class and one dimension")
-    merged = cls.__new__(cls)
-    DistanceField.__init__(merged, fields[0].dim)
-    merged._set_params(**{name: torch.cat([getattr(f, name) for f in fields]) for name in cls.params})
-    return merged
+    return _primitive_like(fields[0], {name: torch.cat([getattr(f, name) for f in fields]) for name in cls.params})
+
+
+def _primitive_like(field: Primitive, params: dict[str, Tensor]) -> Primitive:
+    """A primitive of ``field``'s class and dimension with these parameters (already checked): a shallow copy with its own
+    buffers, made per control tick for fields in motion, so no module is constructed (which costs ~20x as much)."""
+    counts = {name: t.shape[0] for name, t in params.items()}
+    if len(set(counts.values())) != 1:
+        raise ValueError(f"{type(field).__name__}: parameters disagree on the number of shapes: {counts}")
+    made = copy.copy(field)
+    made._buffers = {**field._buffers, **params}
+    return made
 
 
 def _points(value, name: str, count: int | None = None) -> Tensor:
@@ -89,6 +116,7 @@ class Sphere(Primitive):
     """
 
     params = ("center", "radius")
+    motion = {"center": "point", "radius": "size"}
 
     def __init__(self, center, radius):
         center = _points(center, "center")
@@ -136,6 +164,7 @@ class Box(Primitive):
     """
 
     params = ("center", "half_extents", "rotation")
+    motion = {"center": "point", "half_extents": "size", "rotation": "frame"}
 
     def __init__(self, center, half_extents, rotation=None):
         center = _points(center, "center")
@@ -180,6 +209,7 @@ class Cylinder(Primitive):
     """
 
     params = ("center", "axis", "radius", "half_height")
+    motion = {"center": "point", "axis": "direction", "radius": "size", "half_height": "size"}
 
     def __init__(self, center, axis, radius, half_height):
         center = _points(center, "center")
@@ -220,6 +250,7 @@ class Capsule(Primitive):
     """The set within ``radius`` of the segment [a, b]: d(x) = ‖x − p(x)‖ − r, p(x) the closest segment point."""
 
     params = ("a", "b", "radius")
+    motion = {"a": "point", "b": "point", "radius": "size"}
 
     def __init__(self, a, b, radius):
         a, b = _points(a, "a"), _points(b, "b")
@@ -246,6 +277,11 @@ class HalfSpace(Primitive):
     """Feasible where normal·x >= offset: d(x) = (n·x − offset)/‖n‖, ∇d = n/‖n‖."""
 
     params = ("normal", "offset")
+
+    def moved(self, rotation: Tensor | None, offset: Tensor) -> Primitive:
+        """n·x >= o carried by x -> R x + p: (R n)·x >= o + (R n)·p."""
+        normal = self.normal if rotation is None else self.normal @ rotation.mT
+        return _primitive_like(self, {"normal": normal, "offset": self.offset + normal @ offset})
 
     def __init__(self, normal, offset):
         raw = _points(normal, "normal")

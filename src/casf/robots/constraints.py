@@ -172,18 +172,19 @@ class RobotConstraints(nn.Module):
     def checked_t(self, qt: Tensor, ahead: Tensor | float | None = None) -> Tensor:
         """Every pair's distance at qt (Q, B) -> (P·K, B): the end-of-step check; fields in motion at their pose ``ahead``
         s later (one per sample)."""
-        return self._pairs(qt.T, ahead=ahead)[1].T
+        return self._pairs(qt.T, ahead=ahead, motion=False)[1].T
 
-    def _pairs(self, q: Tensor, frames: tuple[Tensor, ...] | None = None,
-               ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Tensor, Motion | None]:
+    def _pairs(self, q: Tensor, frames: tuple[Tensor, ...] | None = None, ahead: Tensor | float | None = None,
+               motion: bool = True) -> tuple[Tensor, Tensor, Tensor, Motion | None]:
         """q (B, Q) (and its frames, when known) -> the body points (B, P, 3), every pair's inflated distance (B, P·K),
         workspace normal (B, P·K, 3) and, where fields move, :class:`casf.fields.Motion` (B, P·K) (at their pose
-        ``ahead`` later); the last answer is kept (the check's accepted state is the next step's) while the
+        ``ahead`` later; None without ``motion``); the last answer is kept (the check's accepted state is the next step's) while the
         obstacles' tensors are unchanged (their version counters). Not kept under torch.compile, which traces the
         arithmetic, nor ahead of the fields' clocks, nor where an obstacle tensor has no version counter (made under
         torch.inference_mode: a move in place would not be seen) or takes part in autograd (each backward needs its own graph)."""
         tensors = (*self.workspace.parameters(), *self.workspace.buffers())
-        memo = not (ahead is not None or torch.compiler.is_compiling() or any(t.is_inference() for t in tensors)
+        partial = not motion and bool(self.workspace.moving)  # no motion: not an answer rows_t could take
+        memo = not (ahead is not None or partial or torch.compiler.is_compiling() or any(t.is_inference() for t in tensors)
                     or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors)))
         if memo:
             state = tuple((id(t), t._version) for t in tensors)
@@ -192,10 +193,10 @@ class RobotConstraints(nn.Module):
                 return kept
         rot, origin, _, _ = self.robot.frames(q) if frames is None else frames
         x = point_positions(rot, origin, self.local.to(q), self.link)
-        pairs = (x, *self._pair_distances(x, ahead))
+        pairs = (x, *self._pair_distances(x, ahead, motion))
         return self._last_pairs.put(q, pairs, state) if memo else pairs
 
-    def _pair_distances(self, x: Tensor, ahead: Tensor | float | None = None) -> tuple[Tensor, Tensor, Motion | None]:
+    def _pair_distances(self, x: Tensor, ahead: Tensor | float | None = None, motion: bool = True) -> tuple[Tensor, Tensor, Motion | None]:
         """Points (B, P, 3) -> every pair's inflated distance (B, P·K), workspace normal (B, P·K, 3) and motion (or None)."""
         b, p, _ = x.shape
         offset = self.offset.to(x)[:, None]
@@ -206,7 +207,7 @@ class RobotConstraints(nn.Module):
             n = n.permute(2, 0, 1).reshape(b, p, k, 3)
             return d.reshape(b, p * k), n.reshape(b, p * k, 3), None
         # point-major columns (p B + b), so that a state per sample applies to every point of its sample
-        d, n, motion = self.workspace.evaluate_t(x.transpose(0, 1).reshape(-1, 3).T.contiguous(), ahead)  # (K, P·B), (K, 3, P·B)
+        d, n, motion = self.workspace.evaluate_t(x.transpose(0, 1).reshape(-1, 3).T.contiguous(), ahead, motion)  # (K, P·B), (K, 3, P·B)
         k = d.shape[0]
 
         def per_pair(t: Tensor) -> Tensor:  # (K, P·B) -> (B, P·K)
@@ -214,7 +215,7 @@ class RobotConstraints(nn.Module):
 
         d = (d.reshape(k, p, b).permute(2, 1, 0) - offset).reshape(b, p * k)
         n = n.reshape(k, 3, p, b).permute(3, 2, 0, 1).reshape(b, p * k, 3)
-        return d, n, Motion(*(per_pair(t) for t in motion))
+        return d, n, None if motion is None else Motion(*(per_pair(t) for t in motion))
 
     def _gradients(self, x: Tensor, n: Tensor, axes: Tensor, anchors: Tensor, moves: Tensor) -> Tensor:
         """g = J_iᵀ n (B, M, Q): per joint, n · (a_j × (x − o_j)) for hinges, n · a_j for slides."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import time
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -14,9 +13,10 @@ from casf.qp import check_solver
 from casf.checks import check_finite, check_points, check_same_shape, per_entry, require_number, require_positive
 from casf.fields import ConstraintRows, DistanceField, FieldStack
 from casf.handler import ConstraintHandler
+from casf.shaping.checked import checked_step, end_losses, past
 from casf.shaping.give_way import give_way
 from casf.shaping.metric import apply_inverse_metric, dense_metric
-from casf.shaping.schedules import SCHEDULES, approach_gate, gaussian_influence, normal_stiffness_ratio
+from casf.shaping.schedules import SCHEDULES, approach_gates, gaussian_influence, normal_stiffness_ratio
 from casf.shaping.side import PlanExits, plan_exits, toward_exit
 from casf.shaping.steps import approach_rounding, slide, step_bound
 
@@ -24,11 +24,6 @@ PerConstraint = float | Sequence[float] | Tensor  # one value for every constrai
 DEFAULTS = {"paper": {"alpha": 20.0, "beta": 0.0}, "barrier": {"alpha": 0.1, "beta": -0.5}}
 SIDES = ("flow", "plan")  # which way round a blocked flow goes: its own tangential part's, or the nominal plan's exit
 STEP_FRACTION = 0.9  # θ: a safe Euler step spends at most this fraction of any clearance
-MAX_SHRINKS = 30  # failed end-of-step checks before the sample holds (halving: 2⁻³⁰ ≈ 1e-9)
-CHECK_ROUNDING = 16  # × eps: a checked distance's own rounding (3.6e-15 in float64), not a loss ...
-CHECK_DEPTH = 1e-6  # ... where the distance is below −CHECK_DEPTH (a state well inside, as a robot's measured start in the margin band)
-SHRINK_SAFETY = 0.9  # a failed step is cut to this fraction of the largest step its loss model allows ...
-MAX_SHRINK = 0.9  # ... and to at most this fraction of itself
 
 
 class RowTerms(NamedTuple):
@@ -224,7 +219,7 @@ class CASF(ConstraintHandler):
             raise ValueError(f"plan must have shape (B, P, {self.dim}), got {tuple(plan.shape)}")
         check_finite(plan, "plan")
         points = plan.permute(2, 1, 0)  # (D, P, B)
-        d = _less_margin(self.constraints.rows_t(points.reshape(self.dim, -1)), self.margin).d  # (R, P·B)
+        d = self.constraints.rows_t(points.reshape(self.dim, -1)).less(self.margin).d  # (R, P·B)
         view = copy.copy(self)
         view._exits = plan_exits(d.reshape(d.shape[0], *points.shape[1:]), points.transpose(0, 1))
         return view
@@ -285,7 +280,7 @@ class CASF(ConstraintHandler):
         bound of :meth:`max_euler_step`, so every convex constraint keeps d_k⁺ >= (1 − θ) d_k > 0.
         Checked rows (non-convex components; a robot's body points) are re-evaluated at x⁺: where
         one ends below d − θ d⁺ (for d > 0: more than the fraction θ of its clearance lost;
-        inside: deeper), h is cut (see :meth:`_check_step_t`) — never below the
+        inside: deeper), h is cut (:func:`casf.shaping.checked.checked_step`) — never below the
         proven curvature bound where the rows have one (a step at that bound is kept unchecked) —
         at most ``MAX_SHRINKS`` times, then 0 (the sample holds its state, which is safe). Each
         check costs one evaluation of the checked distances. With ``slide``, a step cut short goes on
@@ -305,14 +300,14 @@ class CASF(ConstraintHandler):
         if self.schedule == "barrier":
             h = torch.minimum(dt, step_bound(rows, ut, vt, STEP_FRACTION, curvature=False))
             if rows.checked is not None:
-                allowance, tau = _check_allowance(rows), approach_rounding(vt)
-                h = self._check_step_t(xt, ut, vt, rows, h, allowance, tau, deadline)
+                allowance, tau = STEP_FRACTION * rows.checked.clamp_min(0.0), approach_rounding(vt)
+                h = checked_step(self._ends_t, xt, ut, vt, rows, h, allowance, tau, STEP_FRACTION, deadline)
             if rows.drift is not None and bool(self.last_infeasible.any()):
                 # no step keeps a sample that could not give way in time, and holding is worse: it goes on with the
                 # velocity that gets it farthest away within the limits (the relaxed give-way) for the whole step
                 h = torch.where(self.last_infeasible, dt, h)
         x_next = xt + h * ut
-        if self.slide and bool((h < dt).any()) and not _past(deadline):  # slide implies the barrier schedule
+        if self.slide and bool((h < dt).any()) and not past(deadline):  # slide implies the barrier schedule
             s, along = self._slide_t(xt, x_next, ut, vt, rows, h, dt, allowance, tau)
             x_next, h = x_next + s * along, h + s
         self._advance(h)
@@ -321,11 +316,11 @@ class CASF(ConstraintHandler):
     def _slide_t(self, xt: Tensor, x_next: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor,
                  dt: Tensor, allowance: Tensor | None, tau: Tensor | None) -> tuple[Tensor, Tensor]:
         """Batch last: the slide (s (B), u′ (D, B)) of :func:`casf.shaping.steps.slide` after the cut step x → x_next (D, B);
-        checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:meth:`_check_end_t`, with
+        checked rows are evaluated at x_next + s u′ and s = 0 where one loses more than the step may (:func:`end_losses`, with
         the step's own tolerances ``allowance`` and ``tau``; None where no row is checked)."""
         s, along = slide(rows, ut, vt, h, dt, STEP_FRACTION, self._slide_weight_t(xt))
         if allowance is not None and bool((s > 0).any()):
-            failed = self._check_end_t(x_next + s * along, rows, h + s, tau, allowance)[1]
+            failed = end_losses(self._ends_t(x_next + s * along, h + s), rows, h + s, tau, allowance)[1]
             s = torch.where(failed, torch.zeros_like(s), s)
         return s, along
 
@@ -333,44 +328,11 @@ class CASF(ConstraintHandler):
         """The metric W (B, D, D) in which the slide is the closest tangent velocity (None: the identity)."""
         return None
 
-    def _check_end_t(self, x_next: Tensor, rows: ConstraintRows, h: Tensor, tau: Tensor,
-                     allowance: Tensor) -> tuple[Tensor, Tensor]:
-        """The checked distances' losses (C, B) over a step of length h (B) that ends at x_next (D, B), and per sample (B)
-        whether one ends below d − θ d⁺ (``allowance`` = θ d⁺ (C, B)): lost more than the fraction θ of its clearance, or (inside, below
-        −``CHECK_DEPTH``) gone deeper than the rounding of the check and of the approach speeds (τ (B)) allow."""
+    def _ends_t(self, x_next: Tensor, h: Tensor) -> Tensor:
+        """The checked distances (C, B) less the margin at x_next (D, B), the end of a step of length h (B): fields in motion
+        at their pose after it."""
         ends = self.constraints.checked_t(x_next, h * self.time_unit) if self.moving else self.constraints.checked_t(x_next)
-        loss = rows.checked - (ends - self.margin)  # (C, B)
-        deep = rows.checked < -CHECK_DEPTH  # (C, B): no rounding can move these across the boundary
-        return loss, (loss > allowance + deep * (CHECK_ROUNDING * torch.finfo(h.dtype).eps + h * tau)).any(0)
-
-    def _check_step_t(self, xt: Tensor, ut: Tensor, vt: Tensor, rows: ConstraintRows, h: Tensor, allowance: Tensor,
-                      tau: Tensor, deadline: float | None = None) -> Tensor:
-        """Shorten h (B) where a checked distance loses more than θ of its clearance over the step.
-
-        A failed step is cut and checked again: halved for non-convex fields (whose losses may be
-        anything: 0 along one wall of a polygon, then steep past its corner), and for a robot's body
-        points by :func:`_cut_step`, a line search on the measured losses whose model a s + c s² is
-        the structure of their proven bound (first order plus the kinematics' curvature). Never below
-        that bound where the rows have one (a step at it is accepted unchecked); without one, after
-        ``MAX_SHRINKS`` failures the sample gets h = 0. Past the ``deadline`` no further check starts: the
-        failing samples take that bound (0 without one) at once. ``allowance`` θ d⁺ (C, B) and ``tau`` (B,) are
-        the check's tolerances (:meth:`_check_end_t`).
-        """
-        proven = None  # computed at the first failed check (most steps pass at once)
-        last = None  # the previous failed (h, losses)
-        for _ in range(MAX_SHRINKS + 1):
-            loss, failed = self._check_end_t(xt + h * ut, rows, h, tau, allowance)
-            if proven is None and bool(failed.any()):
-                proven = torch.zeros_like(h) if rows.curvature is None else step_bound(rows, ut, vt, STEP_FRACTION)
-            bad = failed if proven is None else failed & (h > proven)
-            if not bool(bad.any()):
-                return h
-            if _past(deadline):
-                break
-            cut = 0.5 * h if rows.curvature is None else _cut_step(h, loss, allowance, last)
-            last = (h, loss)
-            h = torch.where(bad, torch.maximum(cut, torch.minimum(proven, h)), h)
-        return torch.where(bad, torch.minimum(proven, h), h)
+        return ends - self.margin
 
     def metric(self, x: Tensor, v: Tensor | None = None) -> Tensor:
         """M(x) of shape (..., D, D) (directional mode: M(x, v)); blocked constraints get stiffness 1/eps."""
@@ -402,14 +364,14 @@ class CASF(ConstraintHandler):
     def _gate(self, rows: ConstraintRows, v: Tensor) -> Tensor | None:
         """The approach gate g(s_k(v)) (R, B) in directional mode, None otherwise (tangent rows are refused in
         directional mode by PullbackCASF)."""
-        return _gate_t(rows.n, v, self.gate_width) if self.directional else None
+        return approach_gates(rows.n, v, self.gate_width) if self.directional else None
 
     def _front_t(self, xt: Tensor, vt: Tensor | None,
                  prepared: tuple[Tensor, ...] | None = None) -> tuple[ConstraintRows, RowTerms, Tensor | None, Tensor, Tensor]:
         """Batch last: xt, vt (D, B) -> the rows (distances less the margin), their terms, v's gate, ρ (R, B), c (B);
         ``prepared``: what the constraint set's ``prepare_t`` gave at xt (a robot's frames), made outside this stage."""
         rows = self.constraints.rows_t(xt) if prepared is None else self.constraints.rows_t(xt, prepared)
-        rows = _less_margin(rows, self.margin).in_time_unit(self.time_unit)
+        rows = rows.less(self.margin).in_time_unit(self.time_unit)
         terms = self._row_terms_t(rows)
         gate = None if vt is None else self._gate(rows, vt)
         rho, c = self._gains_t(terms, gate)
@@ -475,65 +437,6 @@ class CASF(ConstraintHandler):
 
     def _shape(self, x: Tensor, v: Tensor) -> Tensor:
         return self._shaped_t(_batch_last(x), _batch_last(v))[0].T.reshape(x.shape)
-
-
-def _past(deadline: float | None) -> bool:
-    """Whether a ``time.perf_counter()`` deadline is set and has passed."""
-    return deadline is not None and time.perf_counter() >= deadline
-
-
-def _check_allowance(rows: ConstraintRows) -> Tensor:
-    """θ d⁺ (C, B): how much of its clearance a checked distance may lose over a step."""
-    return STEP_FRACTION * rows.checked.clamp_min(0.0)
-
-
-def _cut_step(h: Tensor, loss: Tensor, allowance: Tensor, last: tuple[Tensor, Tensor] | None) -> Tensor:
-    """The next step to try (B) after h (B) lost ``loss`` (C, B) of the checked distances, over their ``allowance`` (C, B).
-
-    Each failing row's loss is modelled as ℓ(s) = a s + c s² (first-order approach plus curvature) and
-    the step cut to ``SHRINK_SAFETY`` × the largest s that keeps every failing row within its allowance A:
-
-    - first failure: c alone, s = h √(A / ℓ(h)), but at least h / 2 (a mild failure is cut just enough;
-      after a steep one the next trial, h / 2, gives the fit below its second point);
-    - later failures: a and c fitted through the last two trials, ℓ(s)/s = a + c s; where the fit has
-      c <= 0 or no root below h, the secant s = h A / ℓ(h), which passes whenever ℓ(s)/s is
-      non-decreasing (any convex loss through 0).
-
-    A row on or inside its constraint (A = 0) is bisected on its first failure (s = h / 2); after that the
-    fit gives s = −a / c where the row departs at first order (a < 0) and curvature brings it back, and 0
-    where it approaches (a >= 0: no step passes, the sample takes the proven bound) — where bisecting
-    used to go on down to that bound, one check at a time.
-    Every cut is at most ``MAX_SHRINK`` × h, so the trials shrink geometrically whatever the model says;
-    the check, not the model, decides what is accepted.
-    """
-    tiny = torch.finfo(h.dtype).tiny
-    ratio = allowance / loss.clamp_min(tiny)
-    if last is None:  # c alone; a row without clearance (A = 0): bisect, for a second point to fit
-        guess = torch.where(allowance > 0, h * ratio.sqrt().clamp_min(0.5), 0.5 * h)
-    else:
-        h0, loss0 = last
-        slope = (loss0 / h0 - loss / h) / (h0 - h)  # c  (h < h0: every cut shrinks)
-        rate = loss / h - slope * h  # a
-        root = (rate * rate + 4.0 * slope.clamp_min(0.0) * allowance).sqrt()
-        fitted = torch.where(rate > 0, 2.0 * allowance / (rate + root).clamp_min(tiny), (root - rate) / (2.0 * slope).clamp_min(tiny))
-        guess = torch.where((slope > 0) & (fitted < h), fitted, h * ratio)
-    step = torch.where(loss > allowance, guess, torch.full_like(guess, float("inf"))).amin(0)
-    return torch.minimum(SHRINK_SAFETY * step, MAX_SHRINK * h)
-
-
-def _less_margin(rows: ConstraintRows, margin: float) -> ConstraintRows:
-    """The rows with every distance (rows, checked, far) reduced by the margin."""
-    if not margin:
-        return rows
-    far = None if rows.far is None else torch.stack([rows.far[0] - margin, rows.far[1]])
-    checked = None if rows.checked is None else rows.checked - margin
-    return rows._replace(d=rows.d - margin, checked=checked, far=far)
-
-
-def _gate_t(n: Tensor, v: Tensor, width: float) -> Tensor:
-    """The approach gate g(s_k) (K, B) of velocities v (D, B) against normals n (K, D, B)."""
-    speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
-    return approach_gate(-(n * v).sum(1) / speed, width)
 
 
 def _batch_last(x: Tensor) -> Tensor:

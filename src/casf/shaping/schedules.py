@@ -50,3 +50,9 @@ def approach_gate(cos_approach: Tensor, width: float) -> Tensor:
     """
     t = (cos_approach / width).clamp(0.0, 1.0)
     return t * (2.0 - t)
+
+
+def approach_gates(n: Tensor, v: Tensor, width: float) -> Tensor:
+    """The approach gate g(s_k) (K, B) of velocities v (D, B) against normals n (K, D, B), batch last."""
+    speed = (v * v).sum(0).clamp_min(torch.finfo(v.dtype).tiny).sqrt()
+    return approach_gate(-(n * v).sum(1) / speed, width)
